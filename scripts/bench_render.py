@@ -7,8 +7,8 @@
 
 Benchmark: the 10-view LeGO rig at 224 x 224, forward and forward+backward, for the 6,706-
 and 11,248-vertex ICT faces; first call vs steady state (training jitter on, new seed each
-iteration); peak RSS; against a naive path run in the same process (scene loaded from XML
-on every call, one ``dr.wrap``-ped ``mi.render`` per view, stock Mitsuba silhouettes).
+iteration); peak RSS; against a naive path run in the same process (one ``dr.wrap``-ped
+``mi.render`` per view, the scene loaded from XML for every view, stock Mitsuba silhouettes).
 
 Study: gradient quality per second of integrators / sample counts. Loss: MSE to renders
 of a different identity; reference gradient: the mean of 4 direct_projective runs at
@@ -68,7 +68,8 @@ def bench_optimized(region: str, rig: str, res: int, spp: int, sppc: int, sppp: 
 
 
 def bench_naive(region: str, rig: str, res: int, spp: int, sppc: int, sppp: int, iters: int) -> dict:
-    """The straightforward path: reload the scene every call, wrap each view's mi.render."""
+    """The straightforward path: for every view, load the scene from XML and render it
+through a ``dr.wrap``-ped ``mi.render`` (one render call per view, scene rebuilt each call)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -81,18 +82,20 @@ def bench_naive(region: str, rig: str, res: int, spp: int, sppc: int, sppp: int,
     faces = mi.UInt32(m.faces.numpy().astype(np.uint32).reshape(-1))
 
     def call(v: torch.Tensor, it: int) -> torch.Tensor:
-        scene = mi.load_file(rig, res=res, spp=spp, sppc=sppc, sppp=sppp)  # rebuilt every call
-        params = mi.traverse(scene)
-        params["face.faces"] = faces
         jit = draw_jitter(rig_info, it)
         targets = group_targets(v[0].detach().numpy(), m.vertex_groups, rig_info)
         imgs = []
-        for i, (view, sensor) in enumerate(zip(rig_info.views, scene.sensors())):
+        for i, view in enumerate(rig_info.views):
+            # One render call per view, the scene rebuilt for each (the issue's naive path).
+            scene = mi.load_file(rig, res=res, spp=spp, sppc=sppc, sppp=sppp)
+            params = mi.traverse(scene)
+            params["face.faces"] = faces
+            sensor = next(s for s in scene.sensors() if s.id() == view.id)
             o, t, u = place_view(view, jit.cams[i], targets)
             params[f"{view.id}.to_world"] = mi.ScalarTransform4f().look_at(o.tolist(), t.tolist(), u.tolist())
 
             @dr.wrap(source="torch", target="drjit")
-            def render_view(x, sensor=sensor, seed=it * 31 + i):
+            def render_view(x, scene=scene, params=params, sensor=sensor, seed=it * 31 + i):
                 params["face.vertex_positions"] = dr.ravel(x)
                 params.update()
                 return mi.render(scene, params, sensor=sensor, seed=seed, spp=0)
@@ -216,7 +219,8 @@ def main() -> int:
     sppp = a.sppp if a.sppp is not None else sig["sppp"].default
     out = Path(a.out)
     jpath = out / "render.json"
-    data = json.loads(jpath.read_text()) if (a.study_only and jpath.is_file()) else {}
+    # Merge: a benchmark run keeps the last study and vice versa.
+    data = json.loads(jpath.read_text()) if jpath.is_file() else {}
     data.update(machine=machine_info(), versions=package_versions())
     if not a.study_only:
         data["config"] = {"rig": Path(a.rig).name, "res": a.res, "spp": a.spp, "sppc": sppc, "sppp": sppp,
