@@ -60,6 +60,7 @@ class FitResult:
     transform: tuple[np.ndarray, np.ndarray, float]
     rms: float
     history: list[float] = field(default_factory=list)
+    method: str = "fit"  # how the coefficients were found: "fit" (this module) or "mage"
 
     def to_model_frame(self, pts: np.ndarray) -> np.ndarray:
         """Target points (N, 3) in input coordinates -> model frame."""

@@ -4,8 +4,9 @@
 - :func:`template` -- template points / faces of an output topology (head, narrow, loop1,
   simplified, or an OBJ lying on the mean face, normalised frame).
 - :func:`stylize` -- ``D_T(template, [z_s; z_e])`` for coefficients (B, n_id), (B, n_exp).
-- :func:`stylize_target` -- target mesh / point cloud -> optimisation fit
-  (:mod:`mi_lego.fit`, the target encoder) -> stylized mesh on a template.
+- :func:`stylize_target` -- target mesh / point cloud -> coefficients (MAGE,
+  :mod:`mi_lego.encode`, when a trained one ships; else the optimisation fit,
+  :mod:`mi_lego.fit`) -> stylized mesh on a template.
 - :func:`animate` -- an expression sweep: OBJ sequence, rendered frames, animated GIF.
 - :func:`blend_styles` -- ``W = alpha W_A + (1 - alpha) W_B`` (LeGO eq. 10); :func:`interpolate`
   writes the blends and a strip figure over alpha.
@@ -114,9 +115,18 @@ def stylize(net: torch.nn.Module, identity: torch.Tensor, expression: torch.Tens
     return torch.cat([net.deform_points(points, z[i:i + chunk]) for i in range(0, z.shape[0], chunk)])
 
 
-def fit_coefficients(target, model, config=None):
-    """Target (path, ``Mesh`` or (verts, faces)) -> :class:`mi_lego.fit.FitResult`."""
-    from .fit import fit_target
+#: Target encoders: ``mage`` (the shipped mesh-agnostic encoder), ``fit`` (optimisation).
+ENCODE_METHODS = ("auto", "mage", "fit")
+
+
+def default_encode_method() -> str:
+    """``mage`` when a trained MAGE ships (``mi_lego/assets/mage/mage.pt``), else ``fit``."""
+    from .encode.mage import DEFAULT_CHECKPOINT
+
+    return "mage" if DEFAULT_CHECKPOINT.is_file() else "fit"
+
+
+def _target_arrays(target) -> tuple[np.ndarray, np.ndarray | None]:
     from .mesh import Mesh
 
     if isinstance(target, (str, os.PathLike)):
@@ -125,12 +135,71 @@ def fit_coefficients(target, model, config=None):
         v, f = target.verts, target.faces
     else:
         v, f = target
-    return fit_target(np.asarray(v), None if f is None else np.asarray(f), model, config)
+    v = v.detach().cpu().numpy() if torch.is_tensor(v) else np.asarray(v)
+    f = None if f is None else (f.detach().cpu().numpy() if torch.is_tensor(f) else np.asarray(f))
+    return v, f
+
+
+def fit_coefficients(target, model, config=None, method: str = "fit", mage=None):
+    """Target (path, ``Mesh`` or (verts, faces)) -> :class:`mi_lego.fit.FitResult`.
+
+    ``method``: ``fit`` (:func:`mi_lego.fit.fit_target`), ``mage`` (a coefficients MAGE,
+    ``mage`` = model, checkpoint path or None for the shipped one; ``rms`` is then the RMS
+    distance of aligned target samples to the predicted face's surface, as for ``fit``) or ``auto``
+    (:func:`default_encode_method`)."""
+    from .fit import fit_target
+
+    v, f = _target_arrays(target)
+    method = default_encode_method() if method == "auto" else method
+    if method == "fit":
+        return fit_target(v, f, model, config)
+    if method != "mage":
+        raise StyleError(f"encode method {method!r}: choose one of {ENCODE_METHODS}")
+    return _mage_coefficients(v, f, model, mage)
+
+
+def _mage_coefficients(v: np.ndarray, f: np.ndarray | None, model, mage=None):
+    from .encode import MAGE, load_mage
+    from .encode.align import sample_input
+    from .fit import FitResult, _closest_on_mesh, umeyama
+
+    m = mage if isinstance(mage, MAGE) else load_mage(mage)
+    if m.config.output != "coefficients":
+        raise StyleError("this MAGE predicts latents, not face-model coefficients; stylize needs a "
+                         "coefficients MAGE (train-mage with target = \"coefficients\")")
+    m.eval()
+    with torch.no_grad():
+        prep = m.prepare(v, f)
+        ops = m.operators(prep)
+        ident, expr = m.coefficients(m.features(prep, ops), ops.to_torch())
+        ident, expr = ident[None].float(), expr[None].clamp(0, 1).float()
+        face = model(ident, expr)[0].numpy()
+    # MAGE aligned the input to the *neutral* head; refine the transform onto the predicted
+    # face (a few ICP steps), so frame="target" and the RMS refer to this face. A scale that
+    # snapped to known units (cm, mm, ...) is exact and stays; otherwise it is refined too.
+    T = prep.transform
+    R, t, sc = T.R, T.t, float(T.scale)
+    P0 = sample_input(v, f, 4000)
+    mf = model.faces.numpy()
+    history = []
+    free_scale = prep.info.get("units") is None
+    for _ in range(8):
+        P = sc * P0 @ R.T + t
+        sqd, fi, bary = _closest_on_mesh(P, face, mf)
+        history.append(float(np.sqrt(np.mean(sqd))))
+        q = np.einsum("nk,nkd->nd", bary, face[mf[fi]].astype(np.float64))
+        keep = sqd <= max(np.quantile(sqd, 0.9), 1e-12)
+        R2, t2, s2 = umeyama(P[keep], q[keep], scale=free_scale)
+        R, t, sc = R2 @ R, s2 * R2 @ t + t2, s2 * sc
+    sqd = _closest_on_mesh(sc * P0 @ R.T + t, face, mf)[0]
+    history.append(float(np.sqrt(np.mean(sqd))))
+    return FitResult(ident, expr, (R, t, sc), history[-1], history, method="mage")
 
 
 def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model=None, fit_config=None,
-                   expression: torch.Tensor | None = None, frame: str = "model") -> dict[str, Any]:
-    """Stylize one target: fit its coefficients, then ``D_T`` on the template.
+                   expression: torch.Tensor | None = None, frame: str = "model", encode: str = "auto",
+                   mage=None) -> dict[str, Any]:
+    """Stylize one target: encode its coefficients, then ``D_T`` on the template.
 
     Args:
         target: mesh path, ``Mesh`` or (verts (N, 3), faces (F, 3) | None).
@@ -138,12 +207,14 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
         expression: (1, n_exp) to override the fitted expression (None: keep it).
         frame: ``model`` (normalised frame) or ``target`` (mapped back to the target's input
             coordinates with the inverse fit transform).
+        encode: ``auto`` | ``mage`` | ``fit`` (see :func:`fit_coefficients`); ``mage``: a MAGE
+            model or checkpoint path (None: the shipped one).
     Returns ``{"verts": (N, 3), "faces": (F, 3), "fit": FitResult}``.
     """
     from .face import FaceModel
 
     model = model or FaceModel("head")
-    fit = fit_coefficients(target, model, fit_config)
+    fit = fit_coefficients(target, model, fit_config, encode, mage)
     pts, faces = template(tmpl, model)
     expr = fit.expression if expression is None else expression
     v = stylize(style.net, fit.identity, expr, pts)[0]
@@ -288,7 +359,8 @@ def interpolate(style_a: Style, style_b: Style, alphas: Sequence[float], identit
 # -- the demo ---------------------------------------------------------------------------------
 def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike] | None = None,
                   n_targets: int = 3, target_seed: int = 900, sigma: float = 0.8, frames: int = 12,
-                  res: int = 192, spp: int = 8, ds_fallback: bool = True, model=None) -> dict[str, Any]:
+                  res: int = 192, spp: int = 8, ds_fallback: bool = True, model=None,
+                  encode: str = "auto") -> dict[str, Any]:
     """End-to-end LeGO demo: three held-out identities and one Loop-subdivided target,
     stylized with two styles; one animated.
 
@@ -298,6 +370,7 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike] | 
             shipped styles (``mi_lego/assets/styles``), then ``runs/*`` holding a ``D_T.pt``. With none there and ``ds_fallback``, the pretrained
             D_S is used as an (unstylized) stand-in so the pipeline still runs end to end, and
             the summary says so.
+        encode: how targets are encoded (:func:`fit_coefficients`: auto | mage | fit).
     Writes ``out/targets/*.obj`` (the held-out faces, Loop target), ``out/<style>/*.obj`` and
     ``*.exr`` (eval-rig front render, linear), ``out/animation/`` (OBJ, PNG, GIF),
     ``out/overview.png`` (rows: targets; columns: target, each style), ``out/summary.json``.
@@ -346,8 +419,8 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike] | 
     fcfg = FitConfig(rounds=8)
     fits = {}
     for name, v, f, tk in targets:
-        fits[name] = fit_coefficients((v, f), model, fcfg)
-        summary["targets"][name] = {"fit_rms": fits[name].rms, "template": tk}
+        fits[name] = fit_coefficients((v, f), model, fcfg, encode)
+        summary["targets"][name] = {"encode": fits[name].method, "fit_rms": fits[name].rms, "template": tk}
     for name, v, f, tk in targets:
         row = [render_front(torch.from_numpy(np.asarray(v))[None], torch.from_numpy(np.asarray(f)), res, spp)[0]]
         for s in loaded:

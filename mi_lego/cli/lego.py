@@ -7,6 +7,13 @@ import json
 from . import CLIError
 
 
+def _add_encode(p) -> None:
+    p.add_argument("--encode", default="auto", choices=("auto", "mage", "fit"),
+                   help="target encoder: mage (the shipped mesh-agnostic encoder), fit (optimisation), "
+                        "auto (mage when a trained one ships, else fit)")
+    p.add_argument("--mage", help="MAGE checkpoint for --encode mage (default: mi_lego/assets/mage/mage.pt)")
+
+
 def register(sub) -> None:
     p = sub.add_parser("exemplar", help="make or check a paired style exemplar (M_S, M_T)")
     es = p.add_subparsers(dest="exemplar_cmd", metavar="<init|sculpt|check>")
@@ -31,6 +38,7 @@ def register(sub) -> None:
     p.add_argument("--mesh-out", help="write the fitted face-model mesh here")
     p.add_argument("--rounds", type=int, default=12)
     p.add_argument("--no-expression", action="store_true", help="fit identity only")
+    _add_encode(p)
     p.set_defaults(func=fit)
 
     p = sub.add_parser("finetune", help="fine-tune D_T for one style (LeGO)")
@@ -55,6 +63,7 @@ def register(sub) -> None:
     p.add_argument("--frame", default="model", choices=("model", "target"),
                    help="output in the normalised frame (default) or the target's coordinates")
     p.add_argument("--neutral", action="store_true", help="drop the fitted expression")
+    _add_encode(p)
     p.set_defaults(func=stylize)
 
     p = sub.add_parser("animate", help="animate a stylized target: OBJ sequence, frames, GIF")
@@ -66,6 +75,7 @@ def register(sub) -> None:
     p.add_argument("--res", type=int, default=192)
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--out", required=True)
+    _add_encode(p)
     p.set_defaults(func=animate)
 
     p = sub.add_parser("interpolate", help="blend two styles' weights (LeGO eq. 10)")
@@ -75,6 +85,7 @@ def register(sub) -> None:
     p.add_argument("--target", default="identity:0", help="target mesh or identity:SEED")
     p.add_argument("--template", default="head")
     p.add_argument("--out", required=True)
+    _add_encode(p)
     p.set_defaults(func=interpolate)
 
 
@@ -118,13 +129,17 @@ def exemplar_check(args) -> int:
 
 def fit(args) -> int:
     from ..face import FaceModel
-    from ..fit import FitConfig, fit_file
+    from ..fit import FitConfig
     from ..io import atomic_write_text
     from ..mesh import save_mesh
+    from ..stylize import fit_coefficients
 
     model = FaceModel("head")
-    r = fit_file(args.target, model, FitConfig(rounds=args.rounds, fit_expression=not args.no_expression))
-    doc = {"target": args.target, "rms": r.rms, "history": r.history, "identity": r.identity[0].tolist(),
+    r = fit_coefficients(args.target, model, FitConfig(rounds=args.rounds, fit_expression=not args.no_expression),
+                         args.encode, args.mage)
+    if args.no_expression:
+        r.expression.zero_()
+    doc = {"target": args.target, "method": r.method, "rms": r.rms, "history": r.history, "identity": r.identity[0].tolist(),
            "expression": r.expression[0].tolist(), "expression_names": list(model.expression_names),
            "rotation": r.transform[0].tolist(), "translation": r.transform[1].tolist(), "scale": r.transform[2]}
     if args.out:
@@ -135,7 +150,7 @@ def fit(args) -> int:
         with torch.no_grad():
             save_mesh(args.mesh_out, model(r.identity, r.expression)[0], model.faces)
     top = sorted(zip(model.expression_names, r.expression[0].tolist()), key=lambda x: -x[1])[:3]
-    print(f"fit {args.target}: RMS distance {r.rms:.5f} (normalised units), |identity| "
+    print(f"fit {args.target} ({r.method}): RMS distance {r.rms:.5f} (normalised units), |identity| "
           f"{float(r.identity.norm()):.2f}, top expressions " + ", ".join(f"{n}={w:.2f}" for n, w in top))
     return 0
 
@@ -162,7 +177,7 @@ def finetune(args) -> int:
     return 0
 
 
-def _identity_of(target: str, model):
+def _identity_of(target: str, model, args=None):
     """``identity:SEED`` -> a sampled identity; else fit the mesh. Returns (identity, expression)."""
     import torch
 
@@ -174,7 +189,7 @@ def _identity_of(target: str, model):
         return model.sample_identity(1, seed, 0.8), torch.zeros(1, model.n_expression)
     from ..stylize import fit_coefficients
 
-    r = fit_coefficients(target, model)
+    r = fit_coefficients(target, model, method=getattr(args, "encode", "auto"), mage=getattr(args, "mage", None))
     return r.identity, r.expression
 
 
@@ -188,9 +203,10 @@ def stylize(args) -> int:
     model = FaceModel("head")
     style = load_style(args.style)
     expr = torch.zeros(1, model.n_expression) if args.neutral else None
-    r = stylize_target(args.target, style, args.template, model, expression=expr, frame=args.frame)
+    r = stylize_target(args.target, style, args.template, model, expression=expr, frame=args.frame,
+                       encode=args.encode, mage=args.mage)
     save_mesh(args.out, r["verts"], r["faces"] if len(r["faces"]) else None)
-    print(f"stylize {args.target} with {style.name}: fit RMS {r['fit'].rms:.5f}; wrote {args.out} "
+    print(f"stylize {args.target} with {style.name}: {r['fit'].method} RMS {r['fit'].rms:.5f}; wrote {args.out} "
           f"({r['verts'].shape[0]} vertices, template {args.template})")
     return 0
 
@@ -200,7 +216,7 @@ def animate(args) -> int:
     from ..stylize import animate as run, load_style, parse_ranges
 
     model = FaceModel("head")
-    ident, _ = _identity_of(args.target, model)
+    ident, _ = _identity_of(args.target, model, args)
     run(load_style(args.style), ident, parse_ranges(args.expressions), args.frames, args.out,
                args.template, model, render=not args.no_render, res=args.res)
     print(f"animate: {args.frames} frames -> {args.out}" + ("" if args.no_render else " (animation.gif)"))
@@ -214,7 +230,7 @@ def interpolate(args) -> int:
     from ..stylize import interpolate as run, load_style
 
     model = FaceModel("head")
-    ident, _ = _identity_of(args.target, model)
+    ident, _ = _identity_of(args.target, model, args)
     alphas = sorted(set(np.linspace(0, 1, max(2, args.steps)).round(4).tolist()) | {round(args.alpha, 4)})
     a, b = load_style(args.styles[0]), load_style(args.styles[1])
     run(a, b, alphas, ident, args.out, args.template, model)

@@ -110,3 +110,49 @@ def test_signed_distance_feature(tiny_mage, narrow_model):
         assert feats.shape == (len(v), 7)
         np.testing.assert_allclose(np.median(feats[inner, 6]), SDIST_SCALE * offset, atol=0.02)
     assert input_features(v, f).shape == (len(v), 6)
+
+
+def test_stylize_and_fit_encode_with_a_coefficients_mage(narrow_model, tmp_path):
+    """--encode mage plumbing: a coefficients MAGE whose output is pinned to a face's true
+    coefficients (std ~ 0) must hand exactly those to the style, and frame="target" must map
+    the result back into the input's (scaled, rotated, moved) coordinates."""
+    from mi_lego.encode import MageConfig
+    from mi_lego.stylize import Style, StyleError, fit_coefficients, stylize_target
+
+    torch.manual_seed(0)
+    m = MAGE(MageConfig(width=16, k_eig=12, id_blocks=1, exp_blocks=2, id_code=8, exp_code=8, hidden=16,
+                        max_verts=500, n_ref=1500, output="coefficients"))
+    m.set_reference(narrow_model.neutral.numpy(), narrow_model.faces.numpy())
+    ident = narrow_model.sample_identity(1, seed=3, sigma=0.8)
+    expr = torch.zeros(1, 53)
+    expr[0, 5] = 0.7
+    m.set_output_stats(torch.cat([ident[0], expr[0]]), torch.zeros(153))
+    with torch.no_grad():
+        target = narrow_model(ident, expr)[0].numpy()
+    cm = unit_candidates()["cm (ICT OBJ)"]  # the input in ICT's OBJ units, rotated and moved
+    T = Similarity(cm, rotation_matrix(np.array([0.3, 1.0, 0.2]), 20.0), np.array([5.0, -3.0, 2.0]))
+    moved = T.apply(target)
+
+    r = fit_coefficients((moved, narrow_model.faces.numpy()), narrow_model, method="mage", mage=m)
+    assert r.method == "mage"
+    assert torch.allclose(r.identity, ident, atol=1e-4) and torch.allclose(r.expression, expr, atol=1e-4)
+    assert r.rms < 2e-3  # the aligned input lies on the predicted face (alignment error only)
+
+    class FaceNet(torch.nn.Module):  # D_T's interface around the face model: output = the face
+        def latent(self, i, e):
+            return torch.cat([i, e], 1)
+
+        def deform_points(self, points, z):
+            return narrow_model(z[:, :100], z[:, 100:])
+
+    style = Style(FaceNet(), "face")
+    out = stylize_target((moved, narrow_model.faces.numpy()), style, "narrow", narrow_model, encode="mage",
+                         mage=m, frame="target")
+    err = np.linalg.norm(out["verts"].numpy() - moved, axis=1).mean() / np.ptp(moved, 0).max()
+    # surface alignment without correspondences: the residual is mostly tangential sliding
+    assert err < 5e-3, err
+    m.config.output = "latent"
+    with pytest.raises(StyleError, match="coefficients MAGE"):
+        fit_coefficients((moved, narrow_model.faces.numpy()), narrow_model, method="mage", mage=m)
+    with pytest.raises(StyleError, match="encode method"):
+        fit_coefficients((moved, None), narrow_model, method="magic")
