@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """LeGO quality checks for fine-tuned styles -> results/lego_quality.md (+ .json).
 
-For every style run ``RUNS/<style>/D_T.pt`` (and its ablation runs ``RUNS/<style>_<ablation>/``
-with ablation in no-style, direct-style, single-view, when present):
+For every style run ``RUNS/<style>/D_T.pt`` (and its ablation runs ``ABLATIONS/<style>_<ablation>/``
+or ``RUNS/<style>_<ablation>/``, ablation in no-style, direct-style, single-view, when present):
 
 1. SP: mean cosine similarity of eval-rig embeddings of stylized held-out targets and of
    the style exemplar M_T; must beat the SP of the unstylized targets themselves.
@@ -68,6 +68,8 @@ def main() -> int:
     ap.add_argument("--n-targets", type=int, default=10)
     ap.add_argument("--seed", type=int, default=5000, help="held-out identities' seed")
     ap.add_argument("--encoder", default="embedded")
+    ap.add_argument("--ablations", default=str(REPO / "runs" / "abl"),
+                    help="folder of ablation runs named <style>_<ablation> (e.g. big_eyes_no-style)")
     ap.add_argument("--ds", default=None, help="D_S for the unstylized reference row (default: the shipped one)")
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--spp", type=int, default=4)
@@ -113,8 +115,9 @@ def main() -> int:
                                                    ex.mt, targets)
         row["offset baseline (M_T - M_S)"] = score(enc, rend, targets + (ex.mt - ex.ms)[None], ex.mt, targets)
         for ab in ABLATIONS:
-            p = run_of[name].parent / f"{run_of[name].name}_{ab}"
-            if (p / "D_T.pt").is_file():
+            cands = [Path(args.ablations) / f"{name}_{ab}", run_of[name].parent / f"{run_of[name].name}_{ab}"]
+            p = next((c for c in cands if (c / "D_T.pt").is_file()), None)
+            if p is not None:
                 row[f"LeGO {ab}"] = score(enc, rend, stylize(load_style(p).net, ids, zero, face.neutral), ex.mt, targets)
         sweep = expression_sweep(face, {"jawOpen": (0.0, 1.0)}, 11)
         gap = mouth_opening(stylize(st.net, ids[:1].expand(11, -1), sweep, face.neutral), face).numpy()

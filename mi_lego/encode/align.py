@@ -54,16 +54,13 @@ class Similarity:
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Similarity:
-    """Least-squares similarity with ``dst ~ s R src + t`` (Umeyama 1991); ``src``, ``dst`` (N, 3)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1.0
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean()) if with_scale else 1.0
-    return Similarity(s, R, mu_d - s * R @ mu_s)
+    """Least-squares similarity with ``dst ~ s R src + t`` (Umeyama 1991); ``src``, ``dst`` (N, 3).
+
+    The :class:`Similarity` form of :func:`mi_lego.fit.umeyama` (one implementation)."""
+    from ..fit import umeyama as _umeyama
+
+    R, t, s = _umeyama(src, dst, scale=with_scale)
+    return Similarity(s, R, t)
 
 
 def _rot(axis: int, deg: float) -> np.ndarray:
