@@ -34,6 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 #: Fine-tuned styles that ship with the package (``mi_lego/assets/styles/<name>/D_T.pt``).
 STYLE_ASSETS = Path(__file__).resolve().parent / "assets" / "styles"
 TEMPLATES = ("head", "narrow", "loop1", "simplified")
+#: The two shipped styles the demo shows (the most visible edits: several features, the cranium).
+DEMO_STYLES = ("caricature", "big_cranium")
 #: Inner-lip landmarks (Multi-PIE 68: 62 upper, 66 lower) for the mouth-opening measure.
 LIP_UPPER, LIP_LOWER = 62, 66
 
@@ -384,9 +386,10 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike] | 
     model = model or FaceModel("head")
     if styles:
         runs = list(styles)
-    else:  # the shipped styles first, then the user's own runs
-        runs = (sorted(p.parent for p in STYLE_ASSETS.glob("*/D_T.pt"))
-                + sorted(p.parent for p in (REPO / "runs").glob("*/D_T.pt")))[:2]
+    else:  # the shipped styles first (DEMO_STYLES leading), then the user's own runs
+        shipped = sorted((p.parent for p in STYLE_ASSETS.glob("*/D_T.pt")),
+                         key=lambda d: (DEMO_STYLES.index(d.name) if d.name in DEMO_STYLES else len(DEMO_STYLES), d.name))
+        runs = (shipped + sorted(p.parent for p in (REPO / "runs").glob("*/D_T.pt")))[:2]
     note = None
     loaded = [s if isinstance(s, Style) else load_style(s) for s in runs]
     if not loaded:

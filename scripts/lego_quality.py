@@ -127,7 +127,7 @@ def main() -> int:
         row["IP_own_best_ge_90pct"] = row["LeGO"]["IP_own_best_share"] >= 0.9
         results[name] = row
     lines = ["# LeGO quality checks", "",
-             f"Encoder `{enc.name}`, eval rig {args.res} px / {args.spp} spp, {args.n_targets} held-out identities "
+             f"Encoder `{enc.name}` (weights {enc.fingerprint or '-'}), eval rig {args.res} px / {args.spp} spp, {args.n_targets} held-out identities "
              f"(seed {args.seed}, sigma 0.8), neutral expression. Regenerate: `python scripts/lego_quality.py`.", ""]
     if args.note:
         lines += [args.note, ""]

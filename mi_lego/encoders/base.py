@@ -15,11 +15,14 @@ class ImageEncoder(torch.nn.Module):
     """Base class: subclasses implement :meth:`forward_srgb` on display-encoded images.
 
     Attributes: ``name`` (the spec string recorded in every output and score name),
-    ``dim`` (embedding size D).
+    ``dim`` (embedding size D), ``fingerprint`` (first 12 hex digits of the weights file's
+    SHA-256, "" when there is no file): ``embedded`` names whichever weights ship, so outputs
+    record this too.
     """
 
     name: str = "encoder"
     dim: int = 0
+    fingerprint: str = ""
 
     def forward_srgb(self, images_nchw: torch.Tensor) -> torch.Tensor:  # pragma: no cover
         raise NotImplementedError

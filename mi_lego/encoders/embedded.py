@@ -12,6 +12,7 @@ Output: float32 (N, 256).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -32,21 +33,26 @@ def _block(cin: int, cout: int) -> nn.Sequential:
 
 
 class RenderEncoderNet(nn.Module):
-    """CNN trunk: (N, 3, S, S) sRGB -> (N, dim). Grey renders, so the input is averaged to luma."""
+    """CNN trunk: (N, 3, S, S) sRGB -> (N, dim). Grey renders, so the input is averaged to luma.
 
-    def __init__(self, dim: int = 256, widths: tuple[int, ...] = (32, 64, 96, 128, 192, 256), size: int = 128):
+    ``widths``: one stride-2 block each; ``pool``: the trunk's output is average-pooled to
+    ``pool x pool`` cells and read out linearly, so a larger ``pool`` keeps more of the image
+    layout (where a shading change is tells which part of the face moved)."""
+
+    def __init__(self, dim: int = 256, widths: tuple[int, ...] = (32, 64, 96, 128, 192, 256), size: int = 128,
+                 pool: int = 2):
         super().__init__()
-        self.size, self.dim = size, dim
+        self.size, self.dim, self.pool = size, dim, int(pool)
         chans = (1,) + tuple(widths)
         self.trunk = nn.Sequential(*[_block(a, b) for a, b in zip(chans[:-1], chans[1:])])
-        self.head = nn.Linear(widths[-1] * 4, dim)  # 2 x 2 average pool keeps coarse layout
+        self.head = nn.Linear(widths[-1] * self.pool ** 2, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.mean(dim=1, keepdim=True)
         if x.shape[-2:] != (self.size, self.size):
             x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
         x = self.trunk(x * 2 - 1)
-        return self.head(F.adaptive_avg_pool2d(x, 2).flatten(1))
+        return self.head(F.adaptive_avg_pool2d(x, self.pool).flatten(1))
 
 
 class EmbeddedEncoder(ImageEncoder):
@@ -72,4 +78,6 @@ class EmbeddedEncoder(ImageEncoder):
         arch = json.loads(cfg_path.read_text()).get("arch", {}) if cfg_path.is_file() else {}
         net = RenderEncoderNet(**{k: tuple(v) if isinstance(v, list) else v for k, v in arch.items()})
         net.load_state_dict(state)
-        return cls(net, "embedded" if path is None else f"embedded:{path}")
+        enc = cls(net, "embedded" if path is None else f"embedded:{path}")
+        enc.fingerprint = hashlib.sha256(ckpt.read_bytes()).hexdigest()[:12]
+        return enc

@@ -337,7 +337,8 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         log_path.unlink()
     write_resolved(cfg, out, seeds={"seed": cfg.seed},
                    extra={"ds": str(ds_path) if ds_path else "<in memory>", "encoder": encoder.name,
-                          "style": ex.name, "renderer": repr(renderer), "ref_fit_mse": ref_mse})
+                          "encoder_weights": encoder.fingerprint, "style": ex.name, "renderer": repr(renderer),
+                          "ref_fit_mse": ref_mse})
     # held-out identities for the contact sheets (fixed, not trained on)
     sheet_ids = model.sample_identity(3, seed=10_000 + cfg.seed, sigma=cfg.identity_sigma)
     zs = ds.config.z_shape
@@ -407,7 +408,8 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         mt_star = dt.deform_points(points, z_ref)[0]
     style_meta = {"style": ex.name, "exemplar": str(ex.path) if ex.path else None, "region": ex.region,
                   "identity_ref": ident_ref[0].tolist(), "expression_ref": expr_ref[0].tolist(),
-                  "ds": str(ds_path) if ds_path else None, "encoder": encoder.name, "iterations": cfg.iterations,
+                  "ds": str(ds_path) if ds_path else None, "encoder": encoder.name,
+                  "encoder_weights": encoder.fingerprint, "iterations": cfg.iterations,
                   "config": to_dict(cfg)}
     save_checkpoint(out / "D_T.pt", dt, step=cfg.iterations, meta=style_meta)
     if cfg.iterations > 0 or not (out / "losses.png").exists():
@@ -423,7 +425,7 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
                "vert_rmse_ds": float((ds_ref - mt).pow(2).mean().sqrt()),     # before fine-tuning, vs M_T
 
                "vert_rmse_dt": float((mt_star - mt).pow(2).mean().sqrt()),     # after, vs M_T
-               "renderer": repr(renderer), "encoder": encoder.name}
+               "renderer": repr(renderer), "encoder": encoder.name, "encoder_weights": encoder.fingerprint}
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     return metrics
 

@@ -16,6 +16,17 @@ TINY = dict(steps=3, faces_per_step=2, basis_faces=40, n_basis=8, checkpoint_eve
 def test_net_shapes_any_resolution():
     net = RenderEncoderNet(dim=16, widths=(8, 16), size=32)
     assert net(torch.rand(3, 3, 50, 70)).shape == (3, 16)
+    grid = RenderEncoderNet(dim=16, widths=(8, 16), size=32, pool=4)  # 8 x 8 trunk output read from 4 x 4 cells
+    assert grid.head.in_features == 16 * 16 and grid(torch.rand(2, 3, 40, 40)).shape == (2, 16)
+
+
+def test_shipped_encoder_records_its_weights_fingerprint():
+    import hashlib
+
+    from mi_lego.encoders.embedded import ASSET_DIR
+
+    enc = EmbeddedEncoder.load()
+    assert enc.fingerprint == hashlib.sha256((ASSET_DIR / "encoder.pt").read_bytes()).hexdigest()[:12]
 
 
 def test_offset_basis_preserves_rms_distance(head_model):
