@@ -13,7 +13,10 @@ Pipeline for one input (mesh or point cloud, any topology / resolution / units /
    away from the frame's origin), plus by default the signed distance to the neutral head
    (:func:`input_features`);
 5. identity encoder (DiffusionNet, ``id_blocks`` blocks -> ``id_code``) and expression
-   encoder (``exp_blocks`` -> ``exp_code``), both globally mean-pooled (mass-weighted);
+   encoder (``exp_blocks`` -> ``exp_code``), both globally mean-pooled (mass-weighted;
+   ``pooling = "mean"``, the reference) or pooled into the cells of a ``grid^3`` lattice over
+   the normalised frame (``pooling = "grid"``: :class:`GridPool`, which keeps *where* on the
+   face a feature occurs; still topology-free, since inputs are aligned first);
 6. ID2ID and exp2exp MLPs, then the latent mapper ``[h_id; h_exp] -> [z_s; z_e]``. Two
    variants (``output``): ``"latent"`` (the paper) predicts standardised latents directly;
    ``"coefficients"`` predicts standardised face-model coefficients and maps them with D_S's
@@ -72,6 +75,9 @@ class MageConfig:
     shape_hidden: list = dataclasses.field(default_factory=lambda: [512, 256])
     exp_hidden: list = dataclasses.field(default_factory=lambda: [128, 64])
     has_mapping: bool = False
+    pooling: str = "mean"            # "mean" (reference) | "grid" (GridPool)
+    grid: int = 3                    # GridPool cells per axis
+    grid_channels: int = 32          # per-vertex channels pooled per cell
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MageConfig":
@@ -140,6 +146,43 @@ def input_features(verts: np.ndarray, faces: np.ndarray | None, ops: Operators |
     return np.concatenate(chans, axis=1).astype(np.float32)
 
 
+class GridPool(nn.Module):
+    """Mass-weighted soft pooling of per-vertex features into a ``g^3`` lattice.
+
+    ``h (V, C)``, ``pos (V, 3)`` normalised frame, ``mass (V,)`` -> ``(g^3 * (C + 1),)``: per
+    cell the weighted mean feature and the cell's share of the surface (so a face-only mask
+    reads as empty cells, not as zeros). Weights are trilinear (tent) over cell centres
+    spanning [-extent, extent], so a vertex's weight changes smoothly with its position."""
+
+    def __init__(self, g: int = 3, extent: float = 0.8):
+        super().__init__()
+        self.g, self.extent = int(g), float(extent)
+        c = torch.linspace(-extent, extent, self.g) if self.g > 1 else torch.zeros(1)
+        self.register_buffer("centres", c, persistent=False)
+
+    def forward(self, h: torch.Tensor, pos: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+        step = (2 * self.extent / (self.g - 1)) if self.g > 1 else 1.0
+        w1 = [(1 - (pos[:, k:k + 1] - self.centres[None]).abs() / step).clamp_min(0) for k in range(3)]  # (V, g)
+        w = (w1[0][:, :, None, None] * w1[1][:, None, :, None] * w1[2][:, None, None, :]).reshape(len(pos), -1)
+        w = w * mass[:, None]                                                    # (V, g^3)
+        tot = w.sum(0)                                                           # (g^3,)
+        feat = (w.T @ h) / tot.clamp_min(1e-8)[:, None]                          # (g^3, C)
+        share = (tot / mass.sum())[:, None]
+        return torch.cat([feat, share], dim=1).flatten()
+
+
+class GridPooled(nn.Module):
+    """A per-vertex DiffusionNet, :class:`GridPool`, then a linear map to ``c_out``."""
+
+    def __init__(self, net: DiffusionNet, c: int, g: int, c_out: int):
+        super().__init__()
+        self.net, self.pool = net, GridPool(g)
+        self.out = nn.Linear(g ** 3 * (c + 1), c_out)
+
+    def forward(self, x: torch.Tensor, ops) -> torch.Tensor:
+        return self.out(self.pool(self.net(x, ops), x[:, :3], ops.mass))
+
+
 class MAGE(nn.Module):
     """Identity + expression DiffusionNets, ID2ID, exp2exp and the latent mapper.
 
@@ -157,10 +200,19 @@ class MAGE(nn.Module):
         if cfg.features not in ("xyz_normals", "xyz_normals_sdist"):
             raise ValueError(f"features must be 'xyz_normals' or 'xyz_normals_sdist', got {cfg.features!r}")
         c_in = 6 if cfg.features == "xyz_normals" else 7
-        self.id_encoder = DiffusionNet(c_in, cfg.id_code, w, cfg.id_blocks, outputs_at="global_mean",
-                                       dropout=cfg.dropout)
-        self.exp_encoder = DiffusionNet(c_in, cfg.exp_code, w, cfg.exp_blocks, outputs_at="global_mean",
-                                        dropout=cfg.dropout)
+        if cfg.pooling not in ("mean", "grid"):
+            raise ValueError(f"pooling must be 'mean' or 'grid', got {cfg.pooling!r}")
+        if cfg.pooling == "mean":
+            self.id_encoder = DiffusionNet(c_in, cfg.id_code, w, cfg.id_blocks, outputs_at="global_mean",
+                                           dropout=cfg.dropout)
+            self.exp_encoder = DiffusionNet(c_in, cfg.exp_code, w, cfg.exp_blocks, outputs_at="global_mean",
+                                            dropout=cfg.dropout)
+        else:
+            c = cfg.grid_channels
+            self.id_encoder = GridPooled(DiffusionNet(c_in, c, w, cfg.id_blocks, outputs_at="vertices",
+                                                      dropout=cfg.dropout), c, cfg.grid, cfg.id_code)
+            self.exp_encoder = GridPooled(DiffusionNet(c_in, c, w, cfg.exp_blocks, outputs_at="vertices",
+                                                       dropout=cfg.dropout), c, cfg.grid, cfg.exp_code)
         self.id2id = MiniMLP([cfg.id_code, h, h])
         self.exp2exp = MiniMLP([cfg.exp_code, h, h // 2])
         if cfg.output not in ("latent", "coefficients"):

@@ -156,3 +156,32 @@ def test_stylize_and_fit_encode_with_a_coefficients_mage(narrow_model, tmp_path)
         fit_coefficients((moved, narrow_model.faces.numpy()), narrow_model, method="mage", mage=m)
     with pytest.raises(StyleError, match="encode method"):
         fit_coefficients((moved, None), narrow_model, method="magic")
+
+
+def test_grid_pooling_mage_encodes_and_is_discretisation_robust(narrow_model, small_mesh):
+    """pooling = "grid": same interface; a Loop-subdivided copy of the same surface (4x the
+    vertices) encodes to nearly the same latent, as with mean pooling."""
+    from mi_lego.encode import MageConfig
+    from mi_lego.encode.mage import GridPool
+    from mi_lego.mesh import loop_subdivide
+
+    pool = GridPool(3)
+    pos = torch.rand(50, 3) * 1.6 - 0.8
+    out = pool(torch.ones(50, 4), pos, torch.ones(50))
+    cells = out.reshape(27, 5)
+    assert torch.allclose(cells[:, 4].sum(), torch.tensor(1.0), atol=1e-5)  # surface shares sum to 1
+    occupied = cells[:, 4] > 0
+    assert torch.allclose(cells[occupied, :4], torch.ones(int(occupied.sum()), 4), atol=1e-5)  # means of ones
+
+    torch.manual_seed(0)
+    m = MAGE(MageConfig(width=16, k_eig=12, id_blocks=1, exp_blocks=1, id_code=8, exp_code=8, hidden=16,
+                        max_verts=5000, n_ref=1500, pooling="grid", grid=3, grid_channels=8))
+    m.set_reference(narrow_model.neutral.numpy(), narrow_model.faces.numpy())
+    v, f = small_mesh
+    z = m.encode(v, f, use_cache=False)
+    lv, lf = loop_subdivide(v, f, 1)
+    z2 = m.encode(lv, lf, use_cache=False)
+    assert z.shape == (1, 320) and torch.isfinite(z).all()
+    assert float((z - z2).norm() / z.norm()) < 0.1
+    with pytest.raises(ValueError, match="pooling"):
+        MAGE(MageConfig(pooling="max"))
