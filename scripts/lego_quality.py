@@ -126,9 +126,12 @@ def main() -> int:
         row["SP_beats_unstylized"] = row["LeGO"]["SP"] > row["unstylized targets"]["SP"]
         row["IP_own_best_ge_90pct"] = row["LeGO"]["IP_own_best_share"] >= 0.9
         results[name] = row
+    command = "python scripts/lego_quality.py " + " ".join(
+        str(Path(a).relative_to(REPO)) if Path(a).is_absolute() and Path(a).is_relative_to(REPO) else a
+        for a in sys.argv[1:])
     lines = ["# LeGO quality checks", "",
              f"Encoder `{enc.name}` (weights {enc.fingerprint or '-'}), eval rig {args.res} px / {args.spp} spp, {args.n_targets} held-out identities "
-             f"(seed {args.seed}, sigma 0.8), neutral expression. Regenerate: `python scripts/lego_quality.py`.", ""]
+             f"(seed {args.seed}, sigma 0.8), neutral expression. Regenerate: `{command}`.", ""]
     if args.note:
         lines += [args.note, ""]
     for name, row in results.items():
