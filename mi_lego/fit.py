@@ -106,6 +106,23 @@ def _closest_on_mesh(pts: np.ndarray, verts: np.ndarray, faces: np.ndarray):
     return np.asarray(sqd).reshape(-1), fi, np.nan_to_num(np.asarray(bary, np.float64))
 
 
+def icp_similarity(P0: np.ndarray, verts: np.ndarray, faces: np.ndarray,
+                   init: tuple[np.ndarray, np.ndarray, float], iters: int, scale: bool = True,
+                   keep: float = 0.9) -> tuple[np.ndarray, np.ndarray, float]:
+    """ICP of points ``P0`` (N, 3) onto the surface ``(verts, faces)``: ``iters`` rounds of
+    closest surface points (the closest ``keep`` share of pairs) and a :func:`umeyama` solve
+    from ``P0``. ``init``: ``(R, t, s)`` with ``x -> s R x + t``. With ``scale=False`` the
+    returned ``s`` is 1, so pass ``P0`` already at its final scale."""
+    R, t, s = init
+    for _ in range(iters):
+        P = s * P0 @ R.T + t
+        sqd, fi, bary = _closest_on_mesh(P, verts, faces)
+        q = np.einsum("nk,nkd->nd", bary, np.asarray(verts, np.float64)[faces[fi]])
+        k = sqd <= max(np.quantile(sqd, keep), 1e-12)
+        R, t, s = umeyama(P0[k], q[k], scale=scale)
+    return R, t, s
+
+
 def target_points(verts: np.ndarray, faces: np.ndarray | None, n: int, seed: int = 0
                   ) -> tuple[np.ndarray, np.ndarray | None]:
     """The target as points: ``(points (N, 3), unit normals (N, 3) or None)``.
@@ -196,12 +213,7 @@ def fit_target(verts: np.ndarray, faces: np.ndarray | None, model, config: FitCo
 
     def align(cur, iters):
         nonlocal R, t, s
-        for _ in range(iters):
-            P = s * P0 @ R.T + t
-            sqd, fi, bary = _closest_on_mesh(P, cur, mf)
-            q = np.einsum("nk,nkd->nd", bary, cur[mf[fi]])
-            keep = sqd <= max(np.quantile(sqd, 0.9), 1e-12)
-            R, t, s = umeyama(P0[keep], q[keep], scale=fit_scale and not frozen_scale)
+        R, t, s = icp_similarity(P0, cur, mf, (R, t, s), iters, scale=fit_scale and not frozen_scale)
 
     align(posed(coef), cfg.rigid_iters)
     frozen_scale = True

@@ -163,7 +163,7 @@ def fit_coefficients(target, model, config=None, method: str = "fit", mage=None)
 def _mage_coefficients(v: np.ndarray, f: np.ndarray | None, model, mage=None):
     from .encode import MAGE, load_mage
     from .encode.align import sample_input
-    from .fit import FitResult, _closest_on_mesh, umeyama
+    from .fit import FitResult, _closest_on_mesh, icp_similarity
 
     m = mage if isinstance(mage, MAGE) else load_mage(mage)
     if m.config.output != "coefficients":
@@ -180,21 +180,12 @@ def _mage_coefficients(v: np.ndarray, f: np.ndarray | None, model, mage=None):
     # face (a few ICP steps), so frame="target" and the RMS refer to this face. A scale that
     # snapped to known units (cm, mm, ...) is exact and stays; otherwise it is refined too.
     T = prep.transform
-    R, t, sc = T.R, T.t, float(T.scale)
-    P0 = sample_input(v, f, 4000)
+    P0 = float(T.scale) * sample_input(v, f, 4000)  # at MAGE's scale: an ICP without scale keeps it
     mf = model.faces.numpy()
-    history = []
-    free_scale = prep.info.get("units") is None
-    for _ in range(8):
-        P = sc * P0 @ R.T + t
-        sqd, fi, bary = _closest_on_mesh(P, face, mf)
-        history.append(float(np.sqrt(np.mean(sqd))))
-        q = np.einsum("nk,nkd->nd", bary, face[mf[fi]].astype(np.float64))
-        keep = sqd <= max(np.quantile(sqd, 0.9), 1e-12)
-        R2, t2, s2 = umeyama(P[keep], q[keep], scale=free_scale)
-        R, t, sc = R2 @ R, s2 * R2 @ t + t2, s2 * sc
-    sqd = _closest_on_mesh(sc * P0 @ R.T + t, face, mf)[0]
-    history.append(float(np.sqrt(np.mean(sqd))))
+    R, t, s2 = icp_similarity(P0, face, mf, (T.R, T.t, 1.0), 8, scale=prep.info.get("units") is None)
+    sc = s2 * float(T.scale)
+    history = [float(np.sqrt(np.mean(_closest_on_mesh(P0 @ T.R.T + T.t, face, mf)[0]))),
+               float(np.sqrt(np.mean(_closest_on_mesh(s2 * P0 @ R.T + t, face, mf)[0])))]
     return FitResult(ident, expr, (R, t, sc), history[-1], history, method="mage")
 
 
