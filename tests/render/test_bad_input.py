@@ -48,20 +48,25 @@ def test_unparsable_rig_and_rig_without_sensors(tmp_path, small_sphere):
         Renderer(tmp_path / "empty.xml", f)
 
 
+def _edited_rig(path, old: str, new: str):
+    """single_front.xml with ``old`` replaced by ``new``, written to ``path`` (placeholder mesh made absolute)."""
+    text = (SCENES / "single_front.xml").read_text().replace(old, new)
+    path.write_text(text.replace('value="placeholder.ply"', f'value="{SCENES}/placeholder.ply"'))
+    return path
+
+
 def test_rig_that_mitsuba_rejects(tmp_path, small_sphere):
     _, f = small_sphere
-    text = (SCENES / "single_front.xml").read_text().replace('type="diffuse"', 'type="no_such_bsdf"')
-    (tmp_path / "bad.xml").write_text(text.replace('value="placeholder.ply"', f'value="{SCENES}/placeholder.ply"'))
+    rig = _edited_rig(tmp_path / "bad.xml", 'type="diffuse"', 'type="no_such_bsdf"')
     with pytest.raises(RenderError, match="Mitsuba could not load"):
-        Renderer(tmp_path / "bad.xml", f)
+        Renderer(rig, f)
 
 
 def test_rig_without_mesh_placeholder(tmp_path, small_sphere):
     _, f = small_sphere
-    text = (SCENES / "single_front.xml").read_text().replace('id="face"', 'id="other"')
-    (tmp_path / "nomesh.xml").write_text(text.replace('value="placeholder.ply"', f'value="{SCENES}/placeholder.ply"'))
+    rig = _edited_rig(tmp_path / "nomesh.xml", 'id="face"', 'id="other"')
     with pytest.raises(RenderError, match="no mesh shape with id 'face'"):
-        Renderer(tmp_path / "nomesh.xml", f)
+        Renderer(rig, f)
 
 
 def test_unknown_variant(small_sphere):
