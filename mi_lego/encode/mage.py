@@ -16,7 +16,10 @@ Pipeline for one input (mesh or point cloud, any topology / resolution / units /
    encoder (``exp_blocks`` -> ``exp_code``), both globally mean-pooled (mass-weighted;
    ``pooling = "mean"``, the reference) or pooled into the cells of a ``grid^3`` lattice over
    the normalised frame (``pooling = "grid"``: :class:`GridPool`, which keeps *where* on the
-   face a feature occurs; still topology-free, since inputs are aligned first);
+   face a feature occurs; still topology-free, since inputs are aligned first), or onto
+   ``n_anchors`` fixed points of the neutral head's surface (``pooling = "anchors"``:
+   :class:`AnchorPool`, the same idea with cells that follow the surface; docs/mage.md has
+   the measurements that made it the default of ``configs/mage_cpu.toml``);
 6. ID2ID and exp2exp MLPs, then the latent mapper ``[h_id; h_exp] -> [z_s; z_e]``. Two
    variants (``output``): ``"latent"`` (the paper) predicts standardised latents directly;
    ``"coefficients"`` predicts standardised face-model coefficients and maps them with D_S's
@@ -75,9 +78,14 @@ class MageConfig:
     shape_hidden: list = dataclasses.field(default_factory=lambda: [512, 256])
     exp_hidden: list = dataclasses.field(default_factory=lambda: [128, 64])
     has_mapping: bool = False
-    pooling: str = "mean"            # "mean" (reference) | "grid" (GridPool)
+    pooling: str = "mean"            # "mean" (reference) | "grid" (GridPool) | "anchors" (AnchorPool)
     grid: int = 3                    # GridPool cells per axis
-    grid_channels: int = 32          # per-vertex channels pooled per cell
+    grid_channels: int = 32          # per-vertex channels pooled per cell / anchor
+    n_anchors: int = 256             # AnchorPool: anchors on the neutral head (farthest-point subset)
+    # a frozen linear readout from the anchor-pooled signed-distance field, fitted in closed
+    # form (ridge) before training (mi_lego.encode.train.fit_linear_readout); the networks
+    # then learn the residual. Needs features = "xyz_normals_sdist".
+    linear_readout: bool = False
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MageConfig":
@@ -183,6 +191,64 @@ class GridPooled(nn.Module):
         return self.out(self.pool(self.net(x, ops), x[:, :3], ops.mass))
 
 
+def farthest_points(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """Indices int64 (k,) of a greedy farthest-point subset of ``points float (N, 3)``."""
+    p = np.asarray(points, np.float64)
+    k = min(int(k), len(p))
+    idx = np.empty(k, np.int64)
+    idx[0] = start
+    d = np.linalg.norm(p - p[start], axis=1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(d))
+        d = np.minimum(d, np.linalg.norm(p - p[idx[i]], axis=1))
+    return idx
+
+
+class AnchorPool(nn.Module):
+    """Mass-weighted Gaussian pooling of per-vertex features onto ``K`` anchors on the neutral head.
+
+    ``h (V, C)``, ``pos (V, 3)`` normalised frame, ``mass (V,)`` -> ``(K * (C + 1),)``: per
+    anchor the weighted mean feature of the input surface around it and its coverage (the
+    pooled mass relative to the mean over anchors, so the missing back of a face-only mask
+    reads as uncovered anchors, not as zeros). Like :class:`GridPool` it keeps *where* a
+    feature occurs, which the global mean discards, and it is topology-free because inputs
+    are aligned to the neutral head first; unlike a lattice its cells follow the surface, so
+    none is wasted on empty space. ``anchors`` and ``sigma`` are buffers set by
+    :meth:`set_anchors` (from the template samples, in :meth:`MAGE.set_reference`)."""
+
+    def __init__(self, k: int = 256):
+        super().__init__()
+        self.register_buffer("anchors", torch.zeros(int(k), 3))
+        self.register_buffer("sigma", torch.ones(()))
+
+    def set_anchors(self, points: np.ndarray) -> None:
+        """Anchors: a farthest-point subset of ``points float (N, 3)``; sigma: 0.75 x the mean
+        distance from an anchor to its nearest other anchor (neighbouring kernels overlap)."""
+        from scipy.spatial import cKDTree
+
+        a = np.asarray(points, np.float64)[farthest_points(points, len(self.anchors))]
+        nn_d = cKDTree(a).query(a, k=2)[0][:, 1]
+        self.anchors.copy_(torch.as_tensor(a, dtype=torch.float32))
+        self.sigma.fill_(float(0.75 * nn_d.mean()))
+
+    def forward(self, h: torch.Tensor, pos: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+        d2 = torch.cdist(pos, self.anchors).square()                             # (V, K)
+        w = torch.exp(-0.5 * d2 / self.sigma ** 2) * mass[:, None]
+        tot = w.sum(0)                                                           # (K,)
+        feat = (w.T @ h) / tot.clamp_min(1e-12)[:, None]                         # (K, C)
+        cover = (tot / tot.mean().clamp_min(1e-12))[:, None]
+        return torch.cat([feat, cover], dim=1).flatten()
+
+
+class AnchorPooled(GridPooled):
+    """A per-vertex DiffusionNet, :class:`AnchorPool`, then a linear map to ``c_out``."""
+
+    def __init__(self, net: DiffusionNet, c: int, k: int, c_out: int):
+        nn.Module.__init__(self)
+        self.net, self.pool = net, AnchorPool(k)
+        self.out = nn.Linear(k * (c + 1), c_out)
+
+
 class MAGE(nn.Module):
     """Identity + expression DiffusionNets, ID2ID, exp2exp and the latent mapper.
 
@@ -200,13 +266,19 @@ class MAGE(nn.Module):
         if cfg.features not in ("xyz_normals", "xyz_normals_sdist"):
             raise ValueError(f"features must be 'xyz_normals' or 'xyz_normals_sdist', got {cfg.features!r}")
         c_in = 6 if cfg.features == "xyz_normals" else 7
-        if cfg.pooling not in ("mean", "grid"):
-            raise ValueError(f"pooling must be 'mean' or 'grid', got {cfg.pooling!r}")
+        if cfg.pooling not in ("mean", "grid", "anchors"):
+            raise ValueError(f"pooling must be 'mean', 'grid' or 'anchors', got {cfg.pooling!r}")
         if cfg.pooling == "mean":
             self.id_encoder = DiffusionNet(c_in, cfg.id_code, w, cfg.id_blocks, outputs_at="global_mean",
                                            dropout=cfg.dropout)
             self.exp_encoder = DiffusionNet(c_in, cfg.exp_code, w, cfg.exp_blocks, outputs_at="global_mean",
                                             dropout=cfg.dropout)
+        elif cfg.pooling == "anchors":
+            c = cfg.grid_channels
+            self.id_encoder = AnchorPooled(DiffusionNet(c_in, c, w, cfg.id_blocks, outputs_at="vertices",
+                                                        dropout=cfg.dropout), c, cfg.n_anchors, cfg.id_code)
+            self.exp_encoder = AnchorPooled(DiffusionNet(c_in, c, w, cfg.exp_blocks, outputs_at="vertices",
+                                                         dropout=cfg.dropout), c, cfg.n_anchors, cfg.exp_code)
         else:
             c = cfg.grid_channels
             self.id_encoder = GridPooled(DiffusionNet(c_in, c, w, cfg.id_blocks, outputs_at="vertices",
@@ -219,6 +291,17 @@ class MAGE(nn.Module):
             raise ValueError(f"output must be 'latent' or 'coefficients', got {cfg.output!r}")
         n_out = cfg.latent_dim if cfg.output == "latent" else cfg.n_coefficients
         self.mapper = MiniMLP([h + h // 2, 2 * h, n_out])
+        self.readout_pool = self.readout = None
+        if cfg.linear_readout:
+            if cfg.features != "xyz_normals_sdist":
+                raise ValueError("linear_readout needs features = 'xyz_normals_sdist'")
+            self.readout_pool = AnchorPool(cfg.n_anchors)
+            self.readout = nn.Linear(2 * cfg.n_anchors, n_out)
+            for prm in self.readout.parameters():  # fitted in closed form, then frozen
+                nn.init.zeros_(prm)
+                prm.requires_grad_(False)
+            nn.init.zeros_(self.mapper[-1].weight)  # start from the readout alone
+            nn.init.zeros_(self.mapper[-1].bias)
         self.register_buffer("ref_points", torch.zeros(cfg.n_ref, 3))
         self.register_buffer("ref_normals", torch.zeros(cfg.n_ref, 3))
         self.register_buffer("out_mean", torch.zeros(n_out))
@@ -264,6 +347,10 @@ class MAGE(nn.Module):
         pts, fi = trimesh.sample.sample_surface(m, self.config.n_ref, seed=seed)
         self.ref_points.copy_(torch.as_tensor(np.asarray(pts), dtype=torch.float32))
         self.ref_normals.copy_(torch.as_tensor(np.asarray(m.face_normals[fi]), dtype=torch.float32))
+        for pool in (getattr(self.id_encoder, "pool", None), getattr(self.exp_encoder, "pool", None),
+                     self.readout_pool):
+            if isinstance(pool, AnchorPool):
+                pool.set_anchors(self.ref_points.numpy())
         self._aligner = None
 
     def set_output_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
@@ -292,7 +379,15 @@ class MAGE(nn.Module):
         """``feats float32 (V, 6)``, torch operators -> standardised latent ``(latent_dim,)``."""
         h_id = self.id2id(self.id_encoder(feats, ops))
         h_exp = self.exp2exp(self.exp_encoder(feats, ops))
-        return self.mapper(torch.cat([h_id, h_exp], dim=-1))
+        out = self.mapper(torch.cat([h_id, h_exp], dim=-1))
+        if self.readout is not None:
+            out = out + self.readout(self.readout_features(feats, ops.mass))
+        return out
+
+    def readout_features(self, feats: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+        """The linear readout's input: the signed-distance channel of ``feats (V, 7)`` pooled
+        onto the anchors, with coverage: float32 ``(2 * n_anchors,)``."""
+        return self.readout_pool(feats[:, 6:7], feats[:, :3], torch.as_tensor(mass, dtype=feats.dtype))
 
     def coefficients(self, feats: torch.Tensor, ops) -> tuple[torch.Tensor, torch.Tensor]:
         """``"coefficients"`` MAGE: ``identity (n_identity,)``, ``expression (n_expression,)``."""

@@ -50,6 +50,7 @@ from .mage import MAGE, MageConfig
 TRAIN_KINDS = ("original", "loop1", "simplify", "mask", "points", "remesh")
 SAMPLE_TAG = 0x3A6E  # keeps MAGE's sample seeds apart from D_S's training seeds
 VAL_TAG = 0x7A11
+READOUT_TAG = 0x7EAD
 
 
 @dataclass
@@ -77,6 +78,8 @@ class TrainMageConfig:
     refresh_per_step: int = 1
     n_stats: int = 1024              # coefficient draws for the latent statistics
     n_val: int = 12                  # held-out validation samples (spread over the kinds)
+    n_readout: int = 800             # samples for the closed-form linear readout (mage.linear_readout)
+    readout_holdout: float = 0.2     # their share that picks the ridge weight
     val_every: int = 200
     ckpt_every: int = 100
     log_every: int = 10
@@ -248,6 +251,77 @@ def make_sample(index: int, cfg: TrainMageConfig, base, face, mage: MAGE, tag: i
 
 
 @torch.no_grad()
+def readout_sample(index: int, cfg: TrainMageConfig, face, mage: MAGE) -> tuple[torch.Tensor, torch.Tensor, str]:
+    """Sample ``index`` for the linear readout: ``(readout features, standardised target, kind)``.
+
+    The same data as :func:`make_sample` (coefficients, resampled topology, random
+    placement, MAGE's alignment), minus the eigensolve the readout does not need."""
+    from .mage import input_features
+    from .operators import laplacian_and_mass
+
+    rng, ident, expr = _coefficients(index, cfg, face, READOUT_TAG)
+    kind = str(rng.choice(list(cfg.kinds)))
+    neutral, faces = face.neutral.numpy(), face.faces.numpy()
+    verts, tf = posed_variant(kind, neutral, faces, face(ident, expr)[0].numpy(), rng)
+    A = random_similarity(rng, cfg.augment_rotation_deg, cfg.augment_units)
+    prep = mage.prepare(A.apply(verts), tf)
+    mass = laplacian_and_mass(prep.verts, prep.faces)[1]
+    feats = torch.from_numpy(input_features(prep.verts, prep.faces, None, mage.aligner))
+    y = torch.cat([ident[0], expr[0]])
+    return mage.readout_features(feats, torch.from_numpy(mass).float()), (y - mage.out_mean) / mage.out_std, kind
+
+
+@torch.no_grad()
+def fit_linear_readout(mage: MAGE, cfg: TrainMageConfig, face, progress: bool = False) -> dict:
+    """Fit ``mage.readout`` (ridge, closed form) on ``cfg.n_readout`` samples; returns a report.
+
+    Why: a linear map from the anchor-pooled signed-distance field to the coefficients is
+    most of the answer (face-model surfaces are linear in the coefficients; the alignment
+    and the resampling make it only approximately so), and least squares finds it from a few
+    hundred samples, where SGD through the networks needed thousands (docs/mage.md). The
+    ridge weight is chosen on a held-out share by the mean vertex error of the face model's
+    prediction, in % of the bounding-box diagonal; the final fit uses all samples."""
+    from tqdm import tqdm
+
+    if mage.readout is None or mage.config.output != "coefficients":
+        raise ConfigError("fit_linear_readout needs mage.linear_readout = true and target = 'coefficients'")
+    t0 = time.perf_counter()
+    rows = [readout_sample(i, cfg, face, mage) for i in tqdm(range(cfg.n_readout), disable=not progress,
+                                                            desc="linear readout", dynamic_ncols=True)]
+    X = torch.stack([r[0] for r in rows]).double()
+    Y = torch.stack([r[1] for r in rows]).double()
+    n_ho = max(1, int(round(cfg.readout_holdout * len(rows))))
+    n_id = mage.config.n_identity
+
+    def solve(Xa, Ya, lam):
+        mu, ymu = Xa.mean(0), Ya.mean(0)
+        Xc = Xa - mu
+        A = Xc.T @ Xc
+        A += lam * float(A.diagonal().mean()) * torch.eye(len(A), dtype=A.dtype)
+        W = torch.linalg.solve(A, Xc.T @ (Ya - ymu))
+        return W, ymu - mu @ W
+
+    def vertex_err(P, Yt):
+        c_hat = (mage.out_mean + mage.out_std * P.float())
+        c = (mage.out_mean + mage.out_std * Yt.float())
+        d = face(c_hat[:, :n_id], c_hat[:, n_id:]) - face(c[:, :n_id], c[:, n_id:])
+        return float(100 * d.norm(dim=-1).mean() / 2.0)
+
+    lams = [1e-4, 1e-3, 1e-2, 1e-1, 1.0]
+    scores = {}
+    for lam in lams:
+        W, b = solve(X[:-n_ho], Y[:-n_ho], lam)
+        scores[lam] = vertex_err(X[-n_ho:] @ W + b, Y[-n_ho:])
+    best = min(scores, key=scores.get)
+    W, b = solve(X, Y, best)
+    mage.readout.weight.copy_(W.T.float())
+    mage.readout.bias.copy_(b.float())
+    return {"n": len(rows), "holdout": n_ho, "lambda": best, "holdout_err_pct": scores,
+            "mean_predictor_err_pct": vertex_err(torch.zeros_like(Y[-n_ho:]), Y[-n_ho:]),
+            "wall_s": time.perf_counter() - t0}
+
+
+@torch.no_grad()
 def output_stats(base, face, cfg: TrainMageConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and std of the regression target over ``cfg.n_stats`` training coefficient draws."""
     from ..train.sampling import sample_coefficients
@@ -374,6 +448,10 @@ def run_train_mage(cfg: TrainMageConfig, out_dir: str | Path, resume: bool = Fal
         opt.load_state_dict(ck["resume"]["optimizer"])
         set_rng_state(ck["resume"]["rng"])
         start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
+    readout_report = None
+    if mage.readout is not None and not resume:
+        readout_report = fit_linear_readout(mage, cfg, face, progress=cfg.progress)
+        atomic_write_text(out / "readout.json", json.dumps(readout_report, indent=2, default=str))
     write_resolved(cfg, out, seeds={"seed": cfg.seed}, extra={"resumed_from_step": start})
 
     def save(step: int, wall: float, path: Path = ckpt_path, with_resume: bool = True, extra: dict | None = None):
@@ -433,7 +511,10 @@ def run_train_mage(cfg: TrainMageConfig, out_dir: str | Path, resume: bool = Fal
     wall = wall_before + time.perf_counter() - t0
     if val and not val_metrics:
         val_metrics = validate(mage, val, face)
+    if readout_report is None and (out / "readout.json").is_file():
+        readout_report = json.loads((out / "readout.json").read_text())
     summary = {"steps": cfg.steps, "final_loss": loss, "wall_s": wall, "resumed_from_step": start,
+               "linear_readout": readout_report,
                "val": val_metrics, "has_mapping": mage.config.has_mapping, "n_params": sum(p.numel() for p in mage.parameters())}
     if cfg.target == "coefficients" and base is not None:
         mage.attach_mapping(base)  # the shipped model then outputs D_S latents

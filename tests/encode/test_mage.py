@@ -158,12 +158,25 @@ def test_stylize_and_fit_encode_with_a_coefficients_mage(narrow_model, tmp_path)
         fit_coefficients((moved, None), narrow_model, method="magic")
 
 
+def encode_is_discretisation_robust(m, mesh, tol: float = 0.1) -> torch.Tensor:
+    """A Loop-subdivided copy of ``mesh`` (4x the vertices) encodes to nearly the same
+    latent (relative difference < ``tol``); returns the original's latent (1, 320)."""
+    from mi_lego.mesh import loop_subdivide
+
+    v, f = mesh
+    z = m.encode(v, f, use_cache=False)
+    lv, lf = loop_subdivide(v, f, 1)
+    z2 = m.encode(lv, lf, use_cache=False)
+    assert z.shape == (1, 320) and torch.isfinite(z).all()
+    assert float((z - z2).norm() / z.norm()) < tol
+    return z
+
+
 def test_grid_pooling_mage_encodes_and_is_discretisation_robust(narrow_model, small_mesh):
     """pooling = "grid": same interface; a Loop-subdivided copy of the same surface (4x the
     vertices) encodes to nearly the same latent, as with mean pooling."""
     from mi_lego.encode import MageConfig
     from mi_lego.encode.mage import GridPool
-    from mi_lego.mesh import loop_subdivide
 
     pool = GridPool(3)
     pos = torch.rand(50, 3) * 1.6 - 0.8
@@ -177,11 +190,50 @@ def test_grid_pooling_mage_encodes_and_is_discretisation_robust(narrow_model, sm
     m = MAGE(MageConfig(width=16, k_eig=12, id_blocks=1, exp_blocks=1, id_code=8, exp_code=8, hidden=16,
                         max_verts=5000, n_ref=1500, pooling="grid", grid=3, grid_channels=8))
     m.set_reference(narrow_model.neutral.numpy(), narrow_model.faces.numpy())
-    v, f = small_mesh
-    z = m.encode(v, f, use_cache=False)
-    lv, lf = loop_subdivide(v, f, 1)
-    z2 = m.encode(lv, lf, use_cache=False)
-    assert z.shape == (1, 320) and torch.isfinite(z).all()
-    assert float((z - z2).norm() / z.norm()) < 0.1
+    encode_is_discretisation_robust(m, small_mesh)
     with pytest.raises(ValueError, match="pooling"):
         MAGE(MageConfig(pooling="max"))
+
+
+def test_anchor_pooling_reads_where_and_survives_checkpoints(narrow_model, small_mesh, tmp_path):
+    """pooling = "anchors": anchors are a farthest-point subset of the template samples, the
+    pool returns per-anchor weighted means plus coverage (mean 1), a field that differs only
+    on one side of the head changes only the anchors there, and the anchors travel with the
+    checkpoint; a Loop-subdivided copy of the same surface encodes to nearly the same latent."""
+    from mi_lego.encode import MageConfig
+    from mi_lego.encode.mage import AnchorPool, farthest_points, load_mage
+    from mi_lego.nets import save_checkpoint
+
+    pts = np.random.default_rng(0).uniform(-1, 1, (400, 3))
+    idx = farthest_points(pts, 20)
+    assert len(set(idx.tolist())) == 20
+    d = np.linalg.norm(pts[:, None] - pts[idx][None], axis=-1).min(1)
+    dr = np.linalg.norm(pts[:, None] - pts[:20][None], axis=-1).min(1)
+    assert d.max() < dr.max()  # covers the set better than the first 20 points
+
+    pool = AnchorPool(20)
+    pool.set_anchors(pts)
+    pos = torch.as_tensor(pts, dtype=torch.float32)
+    h = torch.ones(400, 2)
+    out = pool(h, pos, torch.ones(400)).reshape(20, 3)
+    assert torch.allclose(out[:, :2], torch.ones(20, 2), atol=1e-5)  # weighted means of ones
+    assert torch.allclose(out[:, 2].mean(), torch.tensor(1.0), atol=1e-5)
+    h2 = h.clone()
+    h2[pos[:, 0] > 0.5, 0] = 3.0  # change the field on the +x side only
+    out2 = pool(h2, pos, torch.ones(400)).reshape(20, 3)
+    side = pool.anchors[:, 0]
+    changed = (out2[:, 0] - out[:, 0]).abs()
+    assert changed[side < -0.5].max() < 0.2 * changed[side > 0.7].min()  # local, up to kernel tails
+
+    torch.manual_seed(0)
+    cfg = MageConfig(width=16, k_eig=12, id_blocks=1, exp_blocks=1, id_code=8, exp_code=8, hidden=16,
+                     max_verts=5000, n_ref=1500, pooling="anchors", n_anchors=32, grid_channels=4)
+    m = MAGE(cfg)
+    m.set_reference(narrow_model.neutral.numpy(), narrow_model.faces.numpy())
+    assert float(m.id_encoder.pool.anchors.abs().sum()) > 0 and float(m.id_encoder.pool.sigma) > 0
+    z = encode_is_discretisation_robust(m, small_mesh)
+    v, f = small_mesh
+    path = save_checkpoint(tmp_path / "m.pt", m, config=m.to_config(), step=0)
+    m2 = load_mage(path)
+    assert torch.equal(m2.id_encoder.pool.anchors, m.id_encoder.pool.anchors)
+    assert torch.allclose(m2.encode(v, f, use_cache=False), z, atol=1e-6)

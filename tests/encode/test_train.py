@@ -105,3 +105,32 @@ def test_cli_train_and_encode(tmp_path, narrow_model, ds_tiny, small_mesh, capsy
     assert main(["encode", str(mesh), "--model", str(tmp_path / "missing.pt")]) == 2
     # the latent target without --base: a one-line error, nothing trained
     assert main(["train-mage", "--out", str(tmp_path / "x"), "--set", 'target="latent"']) == 2
+
+
+def test_linear_readout_is_fitted_in_closed_form_then_frozen(tmp_path, narrow_model):
+    """mage.linear_readout: the ridge readout on the anchor-pooled signed distance alone
+    beats the mean predictor on its held-out share, the training steps leave it untouched
+    (frozen), the model starts from it (mapper output zero-initialised), and resume keeps it."""
+    cfg = tiny_cfg(steps=2, n_readout=60, n_val=2, **{"mage.linear_readout": True, "mage.pooling": "anchors",
+                                                       "mage.n_anchors": 24, "mage.grid_channels": 4})
+    summary = run_train_mage(cfg, tmp_path / "run", face=narrow_model)
+    rep = summary["linear_readout"]
+    assert rep["n"] == 60 and rep["holdout"] == 12
+    best = rep["holdout_err_pct"][rep["lambda"]]
+    assert best < 0.9 * rep["mean_predictor_err_pct"], rep  # 48 samples of a 153-output problem
+    assert json.loads((tmp_path / "run" / "readout.json").read_text())["lambda"] == rep["lambda"]
+
+    from mi_lego.encode import load_mage
+    from mi_lego.encode.train import fit_linear_readout
+
+    m = load_mage(tmp_path / "run" / "model.pt")
+    assert not any(p.requires_grad for p in m.readout.parameters())
+    fresh = load_mage(tmp_path / "run" / "model.pt")
+    for p in fresh.readout.parameters():
+        p.data.zero_()
+    fit_linear_readout(fresh, cfg, narrow_model)  # the same samples give the same fit
+    assert torch.allclose(fresh.readout.weight, m.readout.weight, atol=1e-5)
+    from mi_lego.encode.mage import MAGE, MageConfig
+
+    with pytest.raises(ConfigError, match="linear_readout"):
+        fit_linear_readout(MAGE(MageConfig(output="coefficients")), cfg, narrow_model)
