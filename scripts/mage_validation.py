@@ -14,7 +14,10 @@ For each held-out face (coefficients never drawn in training) and each input kin
 - the D_S floor: the same errors with the true latent ``[M_shape(beta); M_exp(psi)]``;
 - spread: outputs (D_S's head, or D_T's with ``--style``) from every input kind of the same
   face: the largest mean vertex distance of one kind's output to the mean over kinds;
-- placement: the original mesh in ICT OBJ units (cm), rotated 30 degrees and translated.
+- placement: the original mesh in ICT OBJ units (cm), rotated 30 degrees and translated;
+- for a MAGE with a linear readout (``mage.linear_readout``): the same errors with the
+  networks' share switched off (the mapper's output layer zeroed), i.e. what the closed-form
+  readout alone gives, so the table shows what the DiffusionNets add.
 
     python scripts/mage_validation.py [--mage mi_lego/assets/mage/mage.pt] [--base D_S.pt] [--n 6]
 """
@@ -130,6 +133,13 @@ def main(argv=None) -> int:
     if mage.config.output == "coefficients" and not mage.config.has_mapping:
         mage.attach_mapping(base)
     style = load_base(args.style)[0] if args.style else base
+    readout_only = None
+    if getattr(mage, "readout", None) is not None:
+        import copy
+
+        readout_only = copy.deepcopy(mage)
+        torch.nn.init.zeros_(readout_only.mapper[-1].weight)
+        torch.nn.init.zeros_(readout_only.mapper[-1].bias)
     ident, expr = heldout_coefficients(face, args.n, VAL_TAG, "random")
     expr[1::3] = face.expression_vector({"jawOpen": 0.6})  # some strong expressions too
     expr[2::3] = face.expression_vector({"mouthSmile_L": 0.7, "mouthSmile_R": 0.7})
@@ -157,6 +167,9 @@ def main(argv=None) -> int:
             row = {"face": i, "kind": kind, "n_verts": int(len(target)), "mage": e_mage, "mage_s": t_enc,
                    "ds_floor": e_true, "mean_face": e_mean, "units": info["units"],
                    "latent_rel_err": float((z - z_true).norm() / z_true.norm())}
+            if readout_only is not None:
+                row["readout_only"], _ = errors(base, readout_only.encode(target, tf), tv, target, tf, hv, hf,
+                                                tgt_s, partial)
             if i < args.fit_faces:
                 z_fit, finfo = fit_latent(tgt_s if tf is not None else target, base, torch.from_numpy(hv),
                                           steps=args.fit_steps, n_points=args.fit_points, partial=partial)
@@ -185,6 +198,9 @@ def main(argv=None) -> int:
         s.update({f"ds_floor_{m}": float(np.mean([r["ds_floor"][m] for r in rk])) for m in ("vertex", "chamfer")})
         s.update({f"mean_face_{m}": float(np.mean([r["mean_face"][m] for r in rk])) for m in ("vertex", "chamfer")})
         s["mage_s"] = float(np.mean([r["mage_s"] for r in rk]))
+        if readout_only is not None:
+            s.update({f"readout_only_{m}": float(np.mean([r["readout_only"][m] for r in rk]))
+                      for m in ("vertex", "chamfer")})
         s["latent_rel_err"] = float(np.mean([r["latent_rel_err"] for r in rk]))
         rf = [r for r in rk if "fit" in r]
         if rf:
@@ -214,8 +230,9 @@ def main(argv=None) -> int:
          f"MAGE: `{args.mage}`; D_S: `{args.base}`. Command: `python scripts/mage_validation.py "
          + " ".join(sys.argv[1:] if argv is None else argv) + "`.", "",
          "| input kind | MAGE vertex | MAGE chamfer | target | pass | MAGE s | fit vertex | fit chamfer | fit s | "
-         "D_S floor vertex | D_S floor chamfer | mean face vertex | mean face chamfer |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "D_S floor vertex | D_S floor chamfer | mean face vertex | mean face chamfer |"
+         + (" readout-only vertex | readout-only chamfer |" if readout_only is not None else ""),
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if readout_only is not None else "")]
     for kind in KINDS:
         s = summary[kind]
         fit = (f"{s['fit_vertex']:.3f} | {s['fit_chamfer']:.3f} | {s['fit_s']:.1f}" if "fit_vertex" in s
@@ -223,7 +240,9 @@ def main(argv=None) -> int:
         L.append(f"| {LABELS[kind]} | {s['mage_vertex']:.3f} | {s['mage_chamfer']:.3f} | < {s['target_pct']:.0f} | "
                  f"{'yes' if s['pass'] else '**no**'} | {s['mage_s']:.2f} | {fit} | "
                  f"{s['ds_floor_vertex']:.3f} | {s['ds_floor_chamfer']:.3f} | {s['mean_face_vertex']:.3f} | "
-                 f"{s['mean_face_chamfer']:.3f} |")
+                 f"{s['mean_face_chamfer']:.3f} |"
+                 + (f" {s['readout_only_vertex']:.3f} | {s['readout_only_chamfer']:.3f} |"
+                    if readout_only is not None else ""))
     L += ["", f"Spread of the outputs ({'D_T ' + args.style if args.style else 'D_S'}) across the six input kinds "
           f"of the same face (largest mean vertex distance of one kind's output to the mean output): "
           f"mean {spread:.3f} % (target < 1.5 %; {'pass' if spread < 1.5 else '**fail**'}); per face: "
@@ -234,7 +253,9 @@ def main(argv=None) -> int:
           + " % (untransformed input: " + ", ".join(f"{p['vertex_err_pct_untransformed']:.3f}" for p in placement)
           + " %).", "",
           "`mean face`: D_S with the latent of zero coefficients, i.e. an encoder that knows nothing; an encoder "
-          "is useful only where it beats this column.", ""]
+          "is useful only where it beats this column."
+          + (" `readout-only`: the same MAGE with the networks' share switched off (its closed-form linear "
+             "readout of the anchor-pooled signed distance alone)." if readout_only is not None else ""), ""]
     atomic_write_text(Path(args.out).with_suffix(".md"), "\n".join(L) + "\n")
     print("\n".join(L))
     return 0

@@ -460,6 +460,9 @@ def run_train_mage(cfg: TrainMageConfig, out_dir: str | Path, resume: bool = Fal
         res = {"optimizer": opt.state_dict(), "rng": rng_state()} if with_resume else None
         save_checkpoint(path, mage, config=mage.to_config(), step=step, meta=meta, resume=res)
 
+    if readout_report is not None:  # a run killed before its first checkpoint keeps the fit
+        save(start, wall_before)
+
     t0 = time.perf_counter()
     r, P = cfg.refresh_per_step, cfg.pool_size
     bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, dynamic_ncols=True, desc="train-mage")

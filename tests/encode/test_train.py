@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -130,6 +131,19 @@ def test_linear_readout_is_fitted_in_closed_form_then_frozen(tmp_path, narrow_mo
         p.data.zero_()
     fit_linear_readout(fresh, cfg, narrow_model)  # the same samples give the same fit
     assert torch.allclose(fresh.readout.weight, m.readout.weight, atol=1e-5)
+    class Crash(Exception):
+        pass
+
+    def crash(step, loss):
+        raise Crash
+
+    with pytest.raises(Crash):  # killed at step 1: the step-0 checkpoint already holds the fit
+        run_train_mage(dataclasses.replace(cfg, ckpt_every=10), tmp_path / "part", face=narrow_model, callback=crash)
+    resumed = run_train_mage(cfg, tmp_path / "part", resume=True, face=narrow_model)
+    assert resumed["resumed_from_step"] == 0
+    assert resumed["final_loss"] == pytest.approx(summary["final_loss"], rel=1e-5)
+    assert resumed["linear_readout"]["lambda"] == rep["lambda"]
+
     from mi_lego.encode.mage import MAGE, MageConfig
 
     with pytest.raises(ConfigError, match="linear_readout"):
