@@ -237,3 +237,36 @@ def test_anchor_pooling_reads_where_and_survives_checkpoints(narrow_model, small
     m2 = load_mage(path)
     assert torch.equal(m2.id_encoder.pool.anchors, m.id_encoder.pool.anchors)
     assert torch.allclose(m2.encode(v, f, use_cache=False), z, atol=1e-6)
+
+
+@pytest.mark.skipif(not (__import__("mi_lego.encode", fromlist=["x"]).DEFAULT_CHECKPOINT.is_file()),
+                    reason="no shipped MAGE")
+def test_shipped_mage_reconstructs_a_heldout_face(head_model):
+    """The shipped model on one held-out face (seed never drawn in training), placed in cm,
+    rotated 20 degrees and shifted: D_S(MAGE(target)) within 1 % of the bounding-box
+    diagonal for the mesh (issue target for the original topology) and 2 % for a 5k-point
+    cloud; a model that learned nothing sits at ~1.4 % (the mean face, results/mage_validation.md)."""
+    from mi_lego.encode import DEFAULT_CHECKPOINT, load_mage
+    from mi_lego.nets import load_checkpoint
+    from mi_lego.train.ds_eval import heldout_coefficients
+
+    REPO_DS = DEFAULT_CHECKPOINT.parents[1] / "ds_ict_head" / "model.pt"
+    mage = load_mage(DEFAULT_CHECKPOINT)
+    ds, _ = load_checkpoint(REPO_DS)
+    ident, expr = heldout_coefficients(head_model, 1, 0xC0FFEE, "random")
+    with torch.no_grad():
+        target = head_model(ident, expr)[0].numpy()
+    f = head_model.faces.numpy()
+    A = Similarity(unit_candidates()["cm (ICT OBJ)"], rotation_matrix([0.3, 1, 0.1], 20), np.array([5.0, -3, 2]))
+    with torch.no_grad():
+        z_mean = ds.latent(torch.zeros(1, head_model.n_identity), torch.zeros(1, head_model.n_expression))
+
+    def err_pct(z):
+        with torch.no_grad():
+            rec = ds.deform_points(head_model.neutral, z)[0].numpy()
+        return 100 * np.linalg.norm(rec - target, axis=1).mean() / 2.0
+
+    floor = err_pct(z_mean)  # no information: ~2 % for this face
+    for verts, faces, bar in [(target, f, 1.0), (sample_points(target, f, 5000, seed=3), None, 2.0)]:
+        e = err_pct(mage.encode(A.apply(verts), faces, use_cache=False))
+        assert e < bar and e < 0.5 * floor, (faces is None, e, floor)  # measured: 0.54 / 0.70 vs 1.97
