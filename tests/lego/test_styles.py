@@ -71,3 +71,19 @@ def test_identity_residual(face, exemplar):
     r_t = identity_residual(exemplar.mt, face)
     assert r_s["rms"] < 1e-5  # M_S is in the identity span
     assert r_t["rms"] > 1e-3  # the sculpt is not
+
+
+def test_shipped_styles_were_trained_with_the_shipped_encoder():
+    """Every shipped D_T records the fingerprint of the embedded encoder it was fine-tuned
+    with; it must be the encoder that ships now (a retrained encoder needs re-fine-tuned
+    styles, or the scores in results/lego_quality.md no longer describe them)."""
+    from pathlib import Path
+
+    from mi_lego.encoders.embedded import EmbeddedEncoder
+
+    fp = EmbeddedEncoder.load().fingerprint
+    styles = sorted((Path(__file__).resolve().parents[2] / "mi_lego" / "assets" / "styles").glob("*/metrics.json"))
+    assert len(styles) >= 4
+    for m in styles:
+        rec = json.loads(m.read_text())
+        assert rec["encoder"] == "embedded" and rec["encoder_weights"] == fp, m.parent.name
