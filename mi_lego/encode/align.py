@@ -5,13 +5,23 @@ rotation, so every input (mesh or point cloud, whole head or a face-only mask) i
 mapped into the normalised frame by a similarity ``x' = s R x + t`` found by ICP against
 dense samples of the neutral template surface:
 
-1. ~2,000 area-uniform samples of the input (mesh) or a seeded subset (point cloud);
-2. initial guesses: centroids matched, scale ``s0 = rms(reference) / rms(input)`` times
-   {1, 0.75, 0.55} (partial inputs such as masks have a smaller spread than a head), and
-   rotations {none, +-20 deg yaw, +-20 deg pitch};
-3. every start runs a few trimmed point-to-point ICP iterations (nearest reference point,
-   the worst 10 % of pairs dropped, Umeyama closed form per iteration); the start with the
-   lowest trimmed mean distance is refined to convergence.
+1. ~1,000 area-uniform samples of the input (mesh) or a seeded subset (point cloud);
+2. 26 initial guesses: centroids matched, scale ``s0 = rms(reference) / rms(input)`` times
+   {1, 0.7} (partial inputs such as masks have a smaller spread than a head), and
+   rotations {none, +-20, +-40 deg about each axis};
+3. every start runs a few trimmed point-to-point ICP iterations with scale (nearest
+   reference point, the worst 10 % of pairs dropped, Umeyama closed form per iteration) on
+   400 points; the 3 best are each refined on all points, their scale snapped to a unit,
+   then point-to-plane rigid ICP; the lowest trimmed residual wins;
+4. a second pass repeats 2-3 from where the first landed (its starts then sit around the
+   frame's own pose) and is kept if its residual is lower.
+
+Measured on 10 held-out heads x {mesh, mask, 5k-point cloud} x 2 random 30-degree
+rotations in cm (`tests/encode/test_mage.py` checks the mesh case): the single refined
+start of the first version landed a rotated full mesh up to 0.16 frame units (8 % of the
+diagonal) away from the unrotated one in 3 of 4 faces; this version keeps full meshes
+within 0.006, but 2 of the 60 partial / point-cloud cases still find another basin
+(0.04 and 0.20). About 0.3 s per pass.
 
 One-sided pairs (input -> reference) let partial inputs fit the part of the head they
 cover. Because the result depends only on the input's shape, ``align(A x)`` equals
@@ -169,9 +179,17 @@ class ReferenceAligner:
                     return 1.0 / units, name
         return float(scale), None
 
-    def align(self, points: np.ndarray, coarse_iter: int = 6, fine_iter: int = 40, n_coarse: int = 400
-              ) -> tuple[Similarity, dict]:
+    def align(self, points: np.ndarray, coarse_iter: int = 6, fine_iter: int = 40, n_coarse: int = 400,
+              n_refine: int = 3, refine_iter: int = 12, passes: int = 2) -> tuple[Similarity, dict]:
         """Similarity mapping ``points`` float (N, 3) onto the reference.
+
+        Coarse: 26 starts (centroids matched; scale ``s0`` and ``0.7 s0``; no rotation or
+        +-20 / +-40 degrees about each axis) run ``coarse_iter`` similarity-ICP iterations on
+        ``n_coarse`` points; the ``n_refine`` best are each refined on all points (similarity,
+        then the unit snap, then point-to-plane rigid ICP) and the lowest final residual wins.
+        Why several are refined: from a start 30 degrees off, a few coarse iterations do not
+        rank the basins reliably, and a single refined start landed a rotated copy of the same
+        face up to 8 % of the diagonal away from the unrotated one (3 of 4 faces tested).
 
         Returns the transform and ``{"residual": trimmed mean distance (frame units),
         "units": snapped unit name or None, "scale_estimate": ICP scale}``.
@@ -183,16 +201,26 @@ class ReferenceAligner:
             raise ValueError("cannot align: the input has zero extent")
         coarse = src[np.random.default_rng(1).choice(len(src), min(n_coarse, len(src)), replace=False)]
         s0 = self.ref_rms / rms
-        rots = [np.eye(3), _rot(1, 20), _rot(1, -20), _rot(0, 20), _rot(0, -20)]
-        best = None
+        rots = [np.eye(3)] + [_rot(axis, deg) for axis in (0, 1, 2) for deg in (-40, -20, 20, 40)]
+        starts = []
         for s in (s0, 0.7 * s0):
             for R in rots:
                 T, e = self._similarity_icp(coarse, Similarity(s, R, self.ref_center - s * R @ c), coarse_iter)
-                if best is None or e < best[1]:
-                    best = (T, e)
-        T, _ = self._similarity_icp(src, best[0], 2 * coarse_iter)
-        scale, units = self.snap_scale(T.scale)
-        # re-centre at the snapped scale, keep the rotation, then refine rigidly
-        T = Similarity(scale, T.R, T.t + (T.scale - scale) * T.R @ c)
-        T, err = self._rigid_icp(src, T, fine_iter)
-        return T, {"residual": err, "units": units, "scale_estimate": float(best[0].scale)}
+                starts.append((e, len(starts), T))
+        starts.sort(key=lambda x: (x[0], x[1]))
+        best = None
+        for _, _, T0 in starts[:max(1, n_refine)]:
+            T, _ = self._similarity_icp(src, T0, refine_iter)
+            scale, units = self.snap_scale(T.scale)
+            # re-centre at the snapped scale, keep the rotation, then refine rigidly
+            T1 = Similarity(scale, T.R, T.t + (T.scale - scale) * T.R @ c)
+            T1, err = self._rigid_icp(src, T1, fine_iter)
+            if best is None or err < best[1] - 1e-9:
+                best = (T1, err, units, float(T0.scale))
+        T, err, units, s_est = best
+        if passes > 1:  # again from where this pass landed: the starts now sit around the frame's own pose
+            T2, info2 = self.align(T.apply(src), coarse_iter, fine_iter, n_coarse, n_refine, refine_iter, passes - 1)
+            if info2["residual"] < err - 1e-9:
+                T = Similarity(T2.scale * T.scale, T2.R @ T.R, T2.scale * T2.R @ T.t + T2.t)
+                err = info2["residual"]
+        return T, {"residual": err, "units": units, "scale_estimate": s_est}

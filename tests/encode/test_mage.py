@@ -270,3 +270,31 @@ def test_shipped_mage_reconstructs_a_heldout_face(head_model):
     for verts, faces, bar in [(target, f, 1.0), (sample_points(target, f, 5000, seed=3), None, 2.0)]:
         e = err_pct(mage.encode(A.apply(verts), faces, use_cache=False))
         assert e < bar and e < 0.5 * floor, (faces is None, e, floor)  # measured: 0.54 / 0.70 vs 1.97
+
+
+def test_alignment_of_a_rotated_head_lands_where_the_unrotated_one_does(head_model):
+    """A full ICT head (held-out face) in cm, rotated 30 degrees about a random axis and
+    moved: the aligned positions match the untransformed input's to 0.01 frame units (0.5 %
+    of the diagonal). Refining only the best coarse start, in one pass, misses this face by
+    0.18 (a neighbouring basin), which the test also checks, so it would catch a regression."""
+    from mi_lego.encode.align import ReferenceAligner, sample_input
+    from mi_lego.train.ds_eval import heldout_coefficients
+
+    m = MAGE()  # reference samples only; no network needed
+    m.set_reference(head_model.neutral.numpy(), head_model.faces.numpy())
+    al: ReferenceAligner = m.aligner
+    ident, expr = heldout_coefficients(head_model, 2, 0x51DE, "random")
+    with torch.no_grad():
+        v = head_model(ident[1:2], expr[1:2])[0].numpy()
+    f = head_model.faces.numpy()
+    rng = np.random.default_rng(1001)
+    A = Similarity(unit_candidates()["cm (ICT OBJ)"], rotation_matrix(rng.normal(size=3), 30), rng.normal(size=3) * 5)
+
+    def gap(**kw):
+        T0, _ = al.align(sample_input(v, f, 1000), **kw)
+        T1, info = al.align(sample_input(A.apply(v), f, 1000), **kw)
+        assert info["units"] == "cm (ICT OBJ)"
+        return np.abs(T1.apply(A.apply(v)) - T0.apply(v)).max()
+
+    assert gap() < 0.01
+    assert gap(n_refine=1, passes=1) > 0.05
