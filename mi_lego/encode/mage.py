@@ -66,6 +66,8 @@ class MageConfig:
     max_verts: int = 6000            # working resolution (see module docstring)
     n_ref: int = 8000                # template samples for the alignment
     snap_units: bool = True
+    align_refine: int = 3            # coarse alignment starts refined (ReferenceAligner.align)
+    align_passes: int = 2            # alignment passes (the second starts where the first landed)
     # "xyz_normals": positions + normals (the reference's inputs, 6 channels);
     # "xyz_normals_sdist": + signed distance to the neutral head (7 channels, see input_features)
     features: str = "xyz_normals_sdist"
@@ -419,7 +421,8 @@ class MAGE(nn.Module):
             raise MeshError(f"faces must be (F, 3) indices into {len(v)} vertices")
         # align first (area-uniform samples do not depend on the resolution), then reduce in the
         # normalised frame: the simplifier's thresholds are absolute, so this keeps it unit-invariant
-        T, info = self.aligner.align(sample_input(v, f, 1000))
+        T, info = self.aligner.align(sample_input(v, f, 1000), n_refine=self.config.align_refine,
+                                     passes=self.config.align_passes)
         rv, rf = reduce_resolution(T.apply(v).astype(np.float32), f, self.config.max_verts)
         info.update({"n_verts_in": len(v), "n_verts_work": len(rv), "point_cloud": rf is None})
         return PreparedInput(rv, rf, T, info)

@@ -111,7 +111,7 @@ def test_cli_train_and_encode(tmp_path, narrow_model, ds_tiny, small_mesh, capsy
 def test_linear_readout_is_fitted_in_closed_form_then_frozen(tmp_path, narrow_model):
     """mage.linear_readout: the ridge readout on the anchor-pooled signed distance alone
     beats the mean predictor on its held-out share, the training steps leave it untouched
-    (frozen), the model starts from it (mapper output zero-initialised), and resume keeps it."""
+    (frozen), and a run killed before its first checkpoint resumes with the same fit."""
     cfg = tiny_cfg(steps=2, n_readout=60, n_val=2, **{"mage.linear_readout": True, "mage.pooling": "anchors",
                                                        "mage.n_anchors": 24, "mage.grid_channels": 4})
     summary = run_train_mage(cfg, tmp_path / "run", face=narrow_model)
@@ -126,11 +126,7 @@ def test_linear_readout_is_fitted_in_closed_form_then_frozen(tmp_path, narrow_mo
 
     m = load_mage(tmp_path / "run" / "model.pt")
     assert not any(p.requires_grad for p in m.readout.parameters())
-    fresh = load_mage(tmp_path / "run" / "model.pt")
-    for p in fresh.readout.parameters():
-        p.data.zero_()
-    fit_linear_readout(fresh, cfg, narrow_model)  # the same samples give the same fit
-    assert torch.allclose(fresh.readout.weight, m.readout.weight, atol=1e-5)
+
     class Crash(Exception):
         pass
 
@@ -143,6 +139,7 @@ def test_linear_readout_is_fitted_in_closed_form_then_frozen(tmp_path, narrow_mo
     assert resumed["resumed_from_step"] == 0
     assert resumed["final_loss"] == pytest.approx(summary["final_loss"], rel=1e-5)
     assert resumed["linear_readout"]["lambda"] == rep["lambda"]
+    assert torch.equal(load_mage(tmp_path / "part" / "model.pt").readout.weight, m.readout.weight)
 
     from mi_lego.encode.mage import MAGE, MageConfig
 
