@@ -20,8 +20,9 @@ Measured on 10 held-out heads x {mesh, mask, 5k-point cloud} x 2 random 30-degre
 rotations in cm (`tests/encode/test_mage.py` checks the mesh case): the single refined
 start of the first version landed a rotated full mesh up to 0.16 frame units (8 % of the
 diagonal) away from the unrotated one in 3 of 4 faces; this version keeps full meshes
-within 0.006, but 2 of the 60 partial / point-cloud cases still find another basin
-(0.04 and 0.20). About 0.3 s per pass.
+within 0.006, but 3 of the 40 mask / point-cloud cases still differ: a mask by 0.04, and
+one cloud by 0.20 under both rotations (there the *unrotated* cloud lands in the other
+basin). About 0.3 s per pass.
 
 One-sided pairs (input -> reference) let partial inputs fit the part of the head they
 cover. Because the result depends only on the input's shape, ``align(A x)`` equals

@@ -228,9 +228,9 @@ def _coefficients(index: int, cfg: TrainMageConfig, face, tag: int):
     return np.random.default_rng(ss), ident, expr
 
 
-def make_sample(index: int, cfg: TrainMageConfig, base, face, mage: MAGE, tag: int = SAMPLE_TAG,
-                kind: str | None = None) -> Sample:
-    """Sample ``index`` (deterministic in ``(cfg.seed, tag, index)``); see the module docstring."""
+def _placed_input(index: int, cfg: TrainMageConfig, base, face, mage: MAGE, tag: int, kind: str | None):
+    """Steps 1-4 of the module docstring for sample ``index``: ``(prepared input, raw target y,
+    kind, identity, expression)``, deterministic in ``(cfg.seed, tag, index)``."""
     rng, ident, expr = _coefficients(index, cfg, face, tag)
     kind = kind or str(rng.choice(list(cfg.kinds)))
     neutral, faces = face.neutral.numpy(), face.faces.numpy()
@@ -243,7 +243,13 @@ def make_sample(index: int, cfg: TrainMageConfig, base, face, mage: MAGE, tag: i
             verts, tf = posed_variant(kind, neutral, faces, face(ident, expr)[0].numpy(), rng)
             y = torch.cat([ident[0], expr[0]])
     A = random_similarity(rng, cfg.augment_rotation_deg, cfg.augment_units)
-    prep = mage.prepare(A.apply(verts), tf)
+    return mage.prepare(A.apply(verts), tf), y, kind, ident, expr
+
+
+def make_sample(index: int, cfg: TrainMageConfig, base, face, mage: MAGE, tag: int = SAMPLE_TAG,
+                kind: str | None = None) -> Sample:
+    """Sample ``index`` (deterministic in ``(cfg.seed, tag, index)``); see the module docstring."""
+    prep, y, kind, ident, expr = _placed_input(index, cfg, base, face, mage, tag, kind)
     ops = mage.operators(prep, use_cache=False)
     feats = mage.features(prep, ops)
     target = ((y - mage.out_mean) / mage.out_std).detach()
@@ -259,15 +265,9 @@ def readout_sample(index: int, cfg: TrainMageConfig, face, mage: MAGE) -> tuple[
     from .mage import input_features
     from .operators import laplacian_and_mass
 
-    rng, ident, expr = _coefficients(index, cfg, face, READOUT_TAG)
-    kind = str(rng.choice(list(cfg.kinds)))
-    neutral, faces = face.neutral.numpy(), face.faces.numpy()
-    verts, tf = posed_variant(kind, neutral, faces, face(ident, expr)[0].numpy(), rng)
-    A = random_similarity(rng, cfg.augment_rotation_deg, cfg.augment_units)
-    prep = mage.prepare(A.apply(verts), tf)
+    prep, y, kind, _, _ = _placed_input(index, cfg, None, face, mage, READOUT_TAG, None)
     mass = laplacian_and_mass(prep.verts, prep.faces)[1]
     feats = torch.from_numpy(input_features(prep.verts, prep.faces, None, mage.aligner))
-    y = torch.cat([ident[0], expr[0]])
     return mage.readout_features(feats, torch.from_numpy(mass).float()), (y - mage.out_mean) / mage.out_std, kind
 
 
