@@ -19,7 +19,7 @@ Pipeline for one input (mesh or point cloud, any topology / resolution / units /
    face a feature occurs; still topology-free, since inputs are aligned first), or onto
    ``n_anchors`` fixed points of the neutral head's surface (``pooling = "anchors"``:
    :class:`AnchorPool`, the same idea with cells that follow the surface; docs/mage.md has
-   the measurements that made it the default of ``configs/mage_cpu.toml``);
+   the measurements behind the shipped ``configs/mage_readout.toml``);
 6. ID2ID and exp2exp MLPs, then the latent mapper ``[h_id; h_exp] -> [z_s; z_e]``. Two
    variants (``output``): ``"latent"`` (the paper) predicts standardised latents directly;
    ``"coefficients"`` predicts standardised face-model coefficients and maps them with D_S's
@@ -181,16 +181,24 @@ class GridPool(nn.Module):
         return torch.cat([feat, share], dim=1).flatten()
 
 
-class GridPooled(nn.Module):
-    """A per-vertex DiffusionNet, :class:`GridPool`, then a linear map to ``c_out``."""
+class _Pooled(nn.Module):
+    """A per-vertex DiffusionNet, a position-aware ``pool`` (``n_pooled`` outputs), then a
+    linear map to ``c_out``."""
 
-    def __init__(self, net: DiffusionNet, c: int, g: int, c_out: int):
+    def __init__(self, net: DiffusionNet, pool: nn.Module, n_pooled: int, c_out: int):
         super().__init__()
-        self.net, self.pool = net, GridPool(g)
-        self.out = nn.Linear(g ** 3 * (c + 1), c_out)
+        self.net, self.pool = net, pool
+        self.out = nn.Linear(n_pooled, c_out)
 
     def forward(self, x: torch.Tensor, ops) -> torch.Tensor:
         return self.out(self.pool(self.net(x, ops), x[:, :3], ops.mass))
+
+
+class GridPooled(_Pooled):
+    """A per-vertex DiffusionNet (``c`` channels), :class:`GridPool` (``g^3`` cells), linear to ``c_out``."""
+
+    def __init__(self, net: DiffusionNet, c: int, g: int, c_out: int):
+        super().__init__(net, GridPool(g), g ** 3 * (c + 1), c_out)
 
 
 def farthest_points(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
@@ -242,13 +250,11 @@ class AnchorPool(nn.Module):
         return torch.cat([feat, cover], dim=1).flatten()
 
 
-class AnchorPooled(GridPooled):
-    """A per-vertex DiffusionNet, :class:`AnchorPool`, then a linear map to ``c_out``."""
+class AnchorPooled(_Pooled):
+    """A per-vertex DiffusionNet (``c`` channels), :class:`AnchorPool` (``k`` anchors), linear to ``c_out``."""
 
     def __init__(self, net: DiffusionNet, c: int, k: int, c_out: int):
-        nn.Module.__init__(self)
-        self.net, self.pool = net, AnchorPool(k)
-        self.out = nn.Linear(k * (c + 1), c_out)
+        super().__init__(net, AnchorPool(k), k * (c + 1), c_out)
 
 
 class MAGE(nn.Module):
