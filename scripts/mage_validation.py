@@ -158,8 +158,11 @@ def main(argv=None) -> int:
             partial = kind == "mask"
             tgt_s = surface_samples(target, tf)
             t0 = time.perf_counter()
-            z, info = mage.encode(target, tf, return_info=True)
+            prep, feats, ops = mage.inputs(target, tf)  # what MAGE.encode does, once for both models
+            with torch.no_grad():
+                z = mage(feats, ops)[None]
             t_enc = time.perf_counter() - t0
+            info = prep.info
             e_mage, head = errors(base, z, tv, target, tf, hv, hf, tgt_s, partial)
             heads.append(deform(style, hv, z))
             e_true, _ = errors(base, z_true, tv, target, tf, hv, hf, tgt_s, partial)
@@ -168,8 +171,9 @@ def main(argv=None) -> int:
                    "ds_floor": e_true, "mean_face": e_mean, "units": info["units"],
                    "latent_rel_err": float((z - z_true).norm() / z_true.norm())}
             if readout_only is not None:
-                row["readout_only"], _ = errors(base, readout_only.encode(target, tf), tv, target, tf, hv, hf,
-                                                tgt_s, partial)
+                with torch.no_grad():
+                    z_ro = readout_only(feats, ops)[None]
+                row["readout_only"], _ = errors(base, z_ro, tv, target, tf, hv, hf, tgt_s, partial)
             if i < args.fit_faces:
                 z_fit, finfo = fit_latent(tgt_s if tf is not None else target, base, torch.from_numpy(hv),
                                           steps=args.fit_steps, n_points=args.fit_points, partial=partial)

@@ -441,15 +441,22 @@ class MAGE(nn.Module):
     def operators(self, prep: PreparedInput, cache_dir=None, use_cache: bool = True) -> Operators:
         return get_operators(prep.verts, prep.faces, self.config.k_eig, cache_dir=cache_dir, use_cache=use_cache)
 
+    def inputs(self, verts, faces=None, cache_dir=None, use_cache: bool = True):
+        """The network's inputs for one surface: ``(PreparedInput, features float32 (V, 6 | 7),
+        torch operators)`` (steps 1-4 of the module docstring), e.g. to run several models
+        that share this MAGE's reference and sizes on the same prepared input."""
+        prep = self.prepare(verts, faces)
+        ops = self.operators(prep, cache_dir, use_cache)
+        return prep, self.features(prep, ops), ops.to_torch()
+
     @torch.no_grad()
     def encode(self, verts, faces=None, cache_dir=None, use_cache: bool = True, return_info: bool = False):
         """Encode one surface: ``verts float (V, 3)`` in any units / placement, ``faces int (F, 3)``
         or None (point cloud) -> latent float32 ``(1, latent_dim)`` (and an info dict)."""
         was_training = self.training
         self.eval()
-        prep = self.prepare(verts, faces)
-        ops = self.operators(prep, cache_dir, use_cache)
-        z = self(self.features(prep, ops), ops.to_torch())[None]
+        prep, feats, ops = self.inputs(verts, faces, cache_dir, use_cache)
+        z = self(feats, ops)[None]
         self.train(was_training)
         if return_info:
             return z, {**prep.info, "transform": prep.transform.to_dict()}
