@@ -7,6 +7,7 @@ normalised frame; errors are mean point errors in % of the neutral head's bbox d
 
     python scripts/bench_deformation_net.py --ckpt mi_lego/assets/ds_ict_head/model.pt --parts quality speed
     python scripts/bench_deformation_net.py --parts conditioning budget --budget-s 240
+    python scripts/bench_deformation_net.py --ckpt OLD.pt --parts quality --quality-key quality_sgd_recipe
 """
 
 from __future__ import annotations
@@ -132,10 +133,13 @@ def train_round_robin(cfgs: dict[str, PretrainConfig], face, budget_s: float, n_
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", default=str(REPO / "mi_lego/assets/ds_ict_head/model.pt"))
-    ap.add_argument("--config", default=str(REPO / "configs/pretrain.toml"))
+    ap.add_argument("--config", default=str(REPO / "configs/pretrain_sgd.toml"),
+                    help="base config of the from-scratch comparisons (conditioning, budget)")
     ap.add_argument("--parts", nargs="+", default=["quality", "speed", "conditioning", "budget"],
                     choices=["quality", "speed", "conditioning", "budget"])
     ap.add_argument("--budget-s", type=float, default=240.0, help="wall time per variant in the comparisons")
+    ap.add_argument("--quality-key", default="quality",
+                    help="json key of the quality part (e.g. quality_sgd_recipe for an older checkpoint)")
     ap.add_argument("--n-eval", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(REPO / "results/bench/deformation_net.json"))
@@ -151,7 +155,7 @@ def main() -> int:
     base = load_config(PretrainConfig, args.config, {"progress": False})
     base.lr_final = base.lr  # constant lr: the comparisons stop on wall time, not on a step count
     if "quality" in args.parts:
-        doc["quality"] = quality(args.ckpt, face, args.n_eval, args.seed)
+        doc[args.quality_key] = quality(args.ckpt, face, args.n_eval, args.seed)
     if "speed" in args.parts:
         doc["speed"] = speed(args.ckpt if Path(args.ckpt).is_file() else None, face)
     if "conditioning" in args.parts:

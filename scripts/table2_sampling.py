@@ -40,6 +40,10 @@ PAPER = {  # LeGO Table 2 (FLAME), MSE x 1e-5
 #: rows: the paper's three, plus SIMS with the vertex mode's point count (isolates the distribution)
 VARIANTS = {"sims": {"sampling": "sims"}, "hybrid": {"sampling": "hybrid"}, "vertex": {"sampling": "vertex"},
             "sims_x1": {"sampling": "sims", "points_factor": 1.0}}
+#: extra rows: the shipped recipe's stage 1 (linear-basis init, no SGD), its trunk fitted on
+#: area-uniform surface points (as shipped) or on template vertices (--linear-steps fit steps)
+LINEAR_VARIANTS = {"linear_sims": {"init_sampling": "sims"}, "linear_vertex": {"init_sampling": "vertex"}}
+LINEAR_BASE = {"init": "linear_basis", "steps": 0, "init_lr": 2e-4, "init_points": 4096}
 COLUMNS = ("original", "simplified", "loop1", "loop2")
 EXTRA = ("points",)
 
@@ -65,12 +69,14 @@ def dense_share(face, tpl_points: torch.Tensor) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(REPO / "configs/pretrain.toml"), help="base config (net, lr, seed)")
+    ap.add_argument("--config", default=str(REPO / "configs/pretrain_sgd.toml"), help="base config (net, lr, seed)")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--sims-factor", type=float, default=4.0, help="SIMS points per face, x V (paper: ~4)")
     ap.add_argument("--point-scale", type=float, default=1 / 64,
                     help="every variant's per-face point budget times this (1: the paper's budgets)")
+    ap.add_argument("--linear-steps", type=int, default=0,
+                    help="add two linear-basis-init rows with this many fit steps (0: none, as in the committed table)")
     ap.add_argument("--n-eval", type=int, default=8, help="held-out faces per template")
     ap.add_argument("--eval-seed", type=int, default=1)
     ap.add_argument("--runs", default=str(REPO / "runs/table2"), help="where the three variants train")
@@ -84,18 +90,24 @@ def main() -> int:
                                                     "point_scale": args.point_scale,
                                                     "n_eval": 0, "num_threads": 1})
     nets, train = {}, {}
-    for variant in VARIANTS:
-        cfg = load_config(PretrainConfig, None, {**to_dict(base), **VARIANTS[variant]})
+    variants = dict(VARIANTS)
+    if args.linear_steps > 0:
+        variants.update({k: {**LINEAR_BASE, "init_steps": args.linear_steps, **v} for k, v in LINEAR_VARIANTS.items()})
+    for variant in variants:
+        cfg = load_config(PretrainConfig, None, {**to_dict(base), **variants[variant]})
         run = Path(args.runs) / variant
         if not (args.load and (run / "model.pt").is_file()):
             t = time.perf_counter()
             s = run_pretrain(cfg, run, face=face)
-            print(f"{variant}: {s['steps']} steps, {time.perf_counter() - t:.0f} s, loss {s['final_loss']:.4g}",
+            loss = "init only" if s["final_loss"] is None else f"loss {s['final_loss']:.4g}"
+            print(f"{variant}: {s['steps']} steps, {time.perf_counter() - t:.0f} s, {loss}",
                   flush=True)
         nets[variant], meta = load_checkpoint(run / "model.pt")
         train[variant] = {"steps": meta["step"], "wall_s": meta["meta"]["wall_s"],
                           "points_per_face": int(json.loads((run / "metrics.json").read_text())["n_query_points"])
-                          if (run / "metrics.json").is_file() else None, "config": meta["config"]}
+                          if (run / "metrics.json").is_file() else None, "config": meta["meta"]["config"]}
+        if variant in LINEAR_VARIANTS:  # per fit step, not per face: the init integrates the faces out
+            train[variant].update(points_per_face=cfg.init_points, steps=cfg.init_steps)
     ident, expr = heldout_coefficients(face, args.n_eval, args.eval_seed, "random")
     table, diag = {v: {} for v in nets}, {}
     for kind in COLUMNS + EXTRA:
@@ -134,19 +146,23 @@ def render_md(doc: dict) -> str:
          f"scaled by point_scale = {doc['base_config']['point_scale']:.4g} from the paper's 4 V / 1.1 V / V (CPU budget).", "",
          "| sampling | points/face | steps | train s | " + " | ".join(COLUMNS) + " | average | surface points |",
          "|---|---|---|---|" + "---|" * (len(COLUMNS) + 2)]
-    for v in VARIANTS:
+    for v in [v for v in r if v in VARIANTS or v in LINEAR_VARIANTS]:
+        if v == "linear_sims":
+            L.append("| *linear-basis init, no SGD (points per fit step, fit steps):* | | | | "
+                     + "| " * len(COLUMNS) + "| |")
         vals = [r[v][k]["mse"] * 1e5 for k in COLUMNS]
         paper = doc["paper_mse_1e-5"].get(v)
         cells = [f"{x:.3f}" + (f" ({paper[k]:.3f})" if paper else "") for x, k in zip(vals, COLUMNS)]
         pavg = f" ({np.mean([paper[k] for k in COLUMNS]):.3f})" if paper else ""
-        name = {"sims_x1": "SIMS, 1x V points (extra)"}.get(v, v)
+        name = {"sims_x1": "SIMS, 1x V points (extra)", "linear_sims": "linear init, SIMS points (shipped kind)",
+                "linear_vertex": "linear init, vertices"}.get(v, v)
         L.append(f"| {name} | {tr[v]['points_per_face']} | {tr[v]['steps']} | {tr[v]['wall_s']:.0f} | "
                  + " | ".join(cells) + f" | {np.mean(vals):.3f}{pavg} | {r[v]['points']['mse'] * 1e5:.3f} |")
     L.append("| zero deformation | | | | " + " | ".join(f"{tp[k]['zero_deformation_mse'] * 1e5:.3f}" for k in COLUMNS)
              + f" | | {tp['points']['zero_deformation_mse'] * 1e5:.3f} |")
     L += ["", "Mean point error, % of the bounding-box diagonal:", "",
           "| sampling | " + " | ".join(COLUMNS + EXTRA) + " |", "|---|" + "---|" * len(COLUMNS + EXTRA)]
-    for v in VARIANTS:
+    for v in r:
         L.append(f"| {v} | " + " | ".join(f"{r[v][k]['err_pct']:.3f}" for k in COLUMNS + EXTRA) + " |")
     L += ["", "Where the templates' points lie (why vertex-only sampling can win on vertex-based templates):", "",
           "| template | points | mean distance to nearest original vertex (x mean edge) | share in the densely meshed half |",

@@ -38,7 +38,9 @@ def pretrain(args) -> int:
 
     cfg = load_config(PretrainConfig, args.config, _overrides(args))
     s = run_pretrain(cfg, args.out, resume=args.resume)
-    line = f"pretrain: {s['steps']} steps, loss {s['final_loss']:.4g}, {s['wall_s'] / 60:.1f} min -> {args.out}/model.pt"
+    init = f"linear-basis init ({s['init']['steps']} fit steps) + " if "init" in s else ""
+    loss = f", loss {s['final_loss']:.4g}" if s["final_loss"] is not None else ""
+    line = f"pretrain: {init}{s['steps']} steps{loss}, {s['wall_s'] / 60:.1f} min -> {args.out}/model.pt"
     if "eval" in s:
         e = s["eval"]
         line += (f"; held-out error {e['random']['err_pct']:.3f}% of the bbox diagonal "

@@ -39,6 +39,7 @@ class PretrainConfig:
     batch_size: int = 4
     lr: float = 5e-4
     lr_final: float = 2e-5           # cosine decay from lr to lr_final over `steps`
+    warmup_steps: int = 0            # linear ramp of the lr over the first steps (after a linear_basis init)
     sampling: str = "sims"           # sims | hybrid | vertex
     points_factor: float = 4.0       # SIMS: surface points per step = points_factor * V
     hybrid_factor: float = 1.1       # hybrid: V vertices + (hybrid_factor - 1) * V surface points
@@ -53,23 +54,38 @@ class PretrainConfig:
     n_eval: int = 16                 # held-out faces evaluated at the end (0: none)
     num_threads: int = 0             # torch threads (0: leave as is)
     progress: bool = True
+    init: str = "zero"               # zero (identity deformation) | linear_basis (see linear_init.py)
+    init_steps: int = 2000           # linear_basis: trunk-fit steps
+    init_lr: float = 1e-4            # linear_basis: trunk-fit Adam learning rate (cosine to 5%)
+    init_points: int = 4096          # linear_basis: points per trunk-fit step
+    init_sampling: str = "sims"      # linear_basis: trunk-fit points: sims (area-uniform) | vertex
     net: NetConfig = field(default_factory=NetConfig)
 
     def validate(self) -> None:
         if self.sampling not in SAMPLING_MODES:
             raise ConfigError(f"sampling must be one of {SAMPLING_MODES}, got {self.sampling!r}")
+        if self.init not in INITS:
+            raise ConfigError(f"init must be one of {INITS}, got {self.init!r}")
         if self.steps < 0 or self.batch_size < 1 or self.ckpt_every < 1:
             raise ConfigError("steps >= 0, batch_size >= 1 and ckpt_every >= 1 are required")
 
+
+INITS = ("zero", "linear_basis")
 
 # Fields that may change on --resume without changing the trajectory of the finished steps.
 _RESUME_FREE = {"steps", "ckpt_every", "log_every", "n_eval", "num_threads", "progress"}
 
 
 def learning_rate(cfg: PretrainConfig, step: int) -> float:
-    """Cosine decay from ``cfg.lr`` (step 0) to ``cfg.lr_final`` (step ``cfg.steps``)."""
+    """Cosine decay from ``cfg.lr`` (step 0) to ``cfg.lr_final`` (step ``cfg.steps``).
+
+    With ``warmup_steps > 0`` the first steps are scaled by ``(step + 1) / warmup_steps``: Adam's
+    first updates move every weight by about ``lr`` whatever its gradient, which undoes a good
+    initialisation (measured: loss 0.013 -> 1.6 in 10 steps at lr 2e-5 after ``linear_basis``).
+    """
     t = min(1.0, step / max(1, cfg.steps))
-    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t))
+    lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t))
+    return lr * min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else lr
 
 
 def _trajectory_config(cfg: PretrainConfig) -> dict:
@@ -96,7 +112,8 @@ def train_step(net, opt, face, cfg: PretrainConfig, step: int) -> float:
 
 
 def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False, face=None,
-                 callback: Callable[[int, float], None] | None = None) -> dict:
+                 callback: Callable[[int, float], None] | None = None,
+                 init_callback: Callable[[int, float], None] | None = None) -> dict:
     """Train D_S; returns a summary dict (also written to ``metrics.json``).
 
     Args:
@@ -105,6 +122,7 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
         resume: continue from ``out_dir/ckpt_last.pt`` (must exist, same trajectory config).
         face: a :class:`mi_lego.face.FaceModel` of ``cfg.region`` (loaded if None).
         callback: ``callback(step_done, loss)`` after every step (tests inject crashes here).
+        init_callback: the same after every step of the ``linear_basis`` init.
     """
     from ..face import FaceModel
 
@@ -121,39 +139,52 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
     net = SurfaceDeformationNet(cfg.net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     start, wall_before = 0, 0.0
-    ckpt_path = out / "ckpt_last.pt"
-    if resume:
+    ckpt_path, init_ckpt = out / "ckpt_last.pt", out / "init_ckpt.pt"
+    # a run killed during the linear-basis init has no ckpt_last.pt yet: --resume continues the init
+    init_resume = resume and not ckpt_path.is_file() and cfg.init == "linear_basis" and init_ckpt.is_file()
+    if resume and not init_resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"--resume: {ckpt_path} not found")
         ck = read_checkpoint(ckpt_path)
-        # Keys added to the config since the checkpoint was written take their defaults
-        # (new fields default to the old behaviour).
-        defaults = _trajectory_config(PretrainConfig())
-        saved = {**defaults, **{k: v for k, v in ck["meta"]["config"].items() if k not in _RESUME_FREE}}
-        saved["net"] = {**defaults["net"], **saved["net"]}
-        now = _trajectory_config(cfg)
-        if saved != now:
-            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-            raise ConfigError(f"--resume: config differs from the checkpoint's in {diff}")
+        _check_same_trajectory(ck["meta"]["config"], cfg)
         net.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["resume"]["optimizer"])
         set_rng_state(ck["resume"]["rng"])
         start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
         _truncate_log(out / "log.jsonl", start)
+    if init_resume:
+        _check_same_trajectory(read_checkpoint(init_ckpt)["meta"]["config"], cfg)
     write_resolved(cfg, out, seeds={"seed": cfg.seed},
                    extra={"resumed_from_step": start, "n_query_points": _n_points(cfg, face)})
+    init_stats = None
+    if cfg.init == "linear_basis" and (not resume or init_resume):
+        from .linear_init import linear_basis_init
+
+        init_stats = linear_basis_init(net, face, seed=cfg.seed, steps=cfg.init_steps, lr=cfg.init_lr,
+                                       points=cfg.init_points, progress=cfg.progress,
+                                       sampling=_coefficient_sampling(cfg), checkpoint=init_ckpt,
+                                       ckpt_every=cfg.ckpt_every, resume=init_resume,
+                                       meta={"config": to_dict(cfg)}, callback=init_callback,
+                                       fit_sampling=cfg.init_sampling)
+        wall_before = init_stats["wall_s"]
 
     def save(step: int, wall: float, path: Path = ckpt_path, with_resume: bool = True):
         meta = {"config": to_dict(cfg), "wall_s": wall, "kind": "D_S", "region": cfg.region}
         res = {"optimizer": opt.state_dict(), "rng": rng_state()} if with_resume else None
         save_checkpoint(path, net, step=step, meta=meta, resume=res)
 
+    if init_stats is not None:  # a killed run resumes after the init, not before it
+        save(0, wall_before)
+        save(0, wall_before, out / "init.pt", with_resume=False)  # stage 1 alone, for comparisons
+        init_ckpt.unlink(missing_ok=True)  # superseded by ckpt_last.pt
+        atomic_write_text(out / "init.json", json.dumps(init_stats, indent=2))
+
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, dynamic_ncols=True, desc="pretrain")
     log = (out / "log.jsonl").open("a")
-    loss = float("nan")
+    loss = None  # no SGD step run (steps = 0, or a resume at the end)
     step = start
     try:
         net.train()
@@ -180,10 +211,29 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
     summary = {"steps": cfg.steps, "final_loss": loss, "wall_s": wall, "sampling": cfg.sampling,
                "n_query_points": _n_points(cfg, face), "resumed_from_step": start,
                "n_params": sum(p.numel() for p in net.parameters())}
+    if (out / "init.json").is_file():
+        summary["init"] = json.loads((out / "init.json").read_text())
     if cfg.n_eval > 0:
         summary["eval"] = evaluate_original(net, face, cfg.n_eval, cfg.seed)
     atomic_write_text(out / "metrics.json", json.dumps(summary, indent=2))
     return summary
+
+
+def _check_same_trajectory(saved_config: dict, cfg: PretrainConfig) -> None:
+    # Keys added to the config since the checkpoint was written take their defaults
+    # (new fields default to the old behaviour).
+    defaults = _trajectory_config(PretrainConfig())
+    saved = {**defaults, **{k: v for k, v in saved_config.items() if k not in _RESUME_FREE}}
+    saved["net"] = {**defaults["net"], **saved["net"]}
+    now = _trajectory_config(cfg)
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        raise ConfigError(f"--resume: config differs from the checkpoint's in {diff}")
+
+
+def _coefficient_sampling(cfg: PretrainConfig) -> dict:
+    return {"identity_sigma": cfg.identity_sigma, "p_active": cfg.expression_p_active,
+            "strong_fraction": cfg.strong_fraction}
 
 
 def _truncate_log(path: Path, step: int) -> None:
