@@ -146,7 +146,7 @@ def _ridge(H: torch.Tensor, Y: torch.Tensor, ridge: float) -> torch.Tensor:
 
 
 def linear_basis_init(net, face, seed: int = 0, steps: int = 2000, lr: float = 1e-4, points: int = 4096,
-                      ridge: float = 1e-6, progress: bool = False, sampling: dict | None = None,
+                      ridge: float = 1e-6, progress: bool = False, coefficient_sampling: dict | None = None,
                       checkpoint: str | Path | None = None, ckpt_every: int = 250, resume: bool = False,
                       meta: dict | None = None, callback: Callable[[int, float], None] | None = None,
                       fit_sampling: str = "sims") -> dict:
@@ -158,7 +158,7 @@ def linear_basis_init(net, face, seed: int = 0, steps: int = 2000, lr: float = 1
         seed: seeds the coefficient RMS estimate and the surface points of every step.
         steps / lr / points: trunk fit (Adam) steps, learning rate, surface points per step.
         ridge: Tikhonov weight of the head solves, relative to ``trace(H^T H) / W``.
-        sampling: keyword arguments of ``sample_coefficients`` (the RMS weighting).
+        coefficient_sampling: keyword arguments of ``sample_coefficients`` (the RMS weighting).
         checkpoint: written atomically every ``ckpt_every`` fit steps (weights + Adam state +
             ``meta``); with ``resume=True`` the fit continues from it bit-for-bit (the points of a
             step depend only on (seed, step)).
@@ -183,7 +183,7 @@ def linear_basis_init(net, face, seed: int = 0, steps: int = 2000, lr: float = 1
     t0 = time.perf_counter()
     n_id, n_exp = cfg.n_identity, cfg.n_expression
     modes = {"shape_map": set_pass_through(net.shape_map, n_id), "exp_map": set_pass_through(net.exp_map, n_exp)}
-    rms = coefficient_rms(face, seed, **(sampling or {}))
+    rms = coefficient_rms(face, seed, **(coefficient_sampling or {}))
     target = (morph_basis(face) * rms[None, :, None]).reshape(face.n_verts, -1)  # (V, 3K), weighted
     W = deform.width
 

@@ -162,7 +162,7 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
 
         init_stats = linear_basis_init(net, face, seed=cfg.seed, steps=cfg.init_steps, lr=cfg.init_lr,
                                        points=cfg.init_points, progress=cfg.progress,
-                                       sampling=_coefficient_sampling(cfg), checkpoint=init_ckpt,
+                                       coefficient_sampling=_coefficient_sampling(cfg), checkpoint=init_ckpt,
                                        ckpt_every=cfg.ckpt_every, resume=init_resume,
                                        meta={"config": to_dict(cfg)}, callback=init_callback,
                                        fit_sampling=cfg.init_sampling)
