@@ -135,8 +135,10 @@ def _surface_batch(face, target: torch.Tensor, n: int, seed: int) -> tuple[torch
     g = torch.Generator().manual_seed(seed)
     fidx, bary = sample_surface(face.neutral, face.faces, n, generator=g)
     pts = interpolate_barycentric(face.neutral, face.faces, fidx, bary)[0]
-    tri = face.faces[fidx]  # same barycentric point of every morph target (any channel count)
-    return pts, sum(target[tri[:, k]] * bary[:, k:k + 1] for k in range(3))
+    # the same barycentric point of every morph target: (V, 3K) viewed as K meshes of (V, 3)
+    per_target = target.view(target.shape[0], -1, 3).transpose(0, 1)
+    y = interpolate_barycentric(per_target, face.faces, fidx, bary)  # (K, n, 3)
+    return pts, y.transpose(0, 1).reshape(n, -1)
 
 
 def _ridge(H: torch.Tensor, Y: torch.Tensor, ridge: float) -> torch.Tensor:
