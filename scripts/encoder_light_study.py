@@ -3,14 +3,14 @@
 
     python scripts/encoder_light_study.py [--variants ctl Ls30 ...] [--out results/encoder_light_study]
 
-Validation check 3 (nose edit >= 3x the light-jitter distance) is the one the shipped encoder
-misses. Each variant (but ``scratch_Ls30``, trained from a random init like the shipped one:
-about 50 min) warm-starts from the shipped weights and trains on with the light /
-edit-pair terms of ``mi_lego.encoders.training.encoder_loss`` (``configs/render_encoder.toml``
-plus the overrides below), then runs the four checks of ``mi_lego.encoders.validation`` on the
-same held-out set as ``scripts/validate_encoders.py``. A variant already trained from the current
-shipped weights (``runs/encoder_light/<name>/train.json``) is not trained again; the checks
-are always recomputed.
+Validation check 3 (nose edit >= 3x the light-jitter distance) is the one the v2 encoder
+missed. Each variant trains with ``configs/render_encoder_v2.toml`` plus its overrides and
+the light / edit-pair / view terms of ``mi_lego.encoders.training.encoder_loss``, either from
+a random init (about 50 min) or on from other weights (v2, the encoder shipped before v3, or
+an earlier variant), then runs the four checks of ``mi_lego.encoders.validation`` on the same
+held-out set as ``scripts/validate_encoders.py``. A variant already trained from the same
+start weights (``runs/encoder_light/<name>/train.json``) is not trained again; the checks are
+always recomputed.
 """
 
 import argparse
@@ -27,23 +27,32 @@ import torch  # noqa: E402
 
 from mi_lego.config import load_config  # noqa: E402
 from mi_lego.encoders import get_encoder  # noqa: E402
-from mi_lego.encoders.embedded import ASSET_DIR  # noqa: E402
 from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
 from mi_lego.encoders.validation import BARS, _normed, embed_fn, make_validation_set, passes, run_checks  # noqa: E402,E501
 from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 
-WARM = {"steps": 150, "lr": 2e-4, "init_from": str(ASSET_DIR / "encoder.pt")}
+#: Start of the warm variants: the v2 encoder (shipped before v3), trained from this config
+#: into ``<runs>/v2`` when that folder does not hold it yet (42 min).
+BASE_CONFIG = REPO / "configs" / "render_encoder_v2.toml"
+WARM = {"steps": 150, "lr": 2e-4}
+#: name: (start: "v2" | "" (random init) | another variant's name, overrides of BASE_CONFIG, what)
 VARIANTS = {
-    "ctl": ({"light_pairs": 2}, "control: 150 more steps, light pairs as plain extra data"),
-    "Ls30": ({"light_pairs": 2, "light_weight": 30}, "light consistency, weight 30"),
-    "Ls100": ({"light_pairs": 2, "light_weight": 100}, "light consistency, weight 100"),
-    "Ls30P1s": ({"light_pairs": 2, "light_weight": 30, "pair_weight": 1, "pair_noise": "shared"},
+    "ctl": ("v2", {"light_pairs": 2}, "control: 150 more steps, light pairs as plain extra data"),
+    "Ls30": ("v2", {"light_pairs": 2, "light_weight": 30}, "light consistency, weight 30"),
+    "Ls100": ("v2", {"light_pairs": 2, "light_weight": 100}, "light consistency, weight 100"),
+    "Ls30P1s": ("v2", {"light_pairs": 2, "light_weight": 30, "pair_weight": 1, "pair_noise": "shared"},
                 "+ edit-pair displacement term (pairs share their noise)"),
-    "Ls30_600": ({"light_pairs": 2, "light_weight": 30, "steps": 600, "lr": 3e-4},
+    "Ls30_600": ("v2", {"light_pairs": 2, "light_weight": 30, "steps": 600, "lr": 3e-4},
                  "light consistency, weight 30, 600 steps at lr 3e-4"),
-    "scratch_Ls30": ({"init_from": "", "steps": 2000, "lr": 1e-3, "light_pairs": 2, "light_weight": 30},
-                     "from scratch (no warm start), 2000 steps at the shipped lr, light consistency 30"),
+    "scratch_Ls30": ("", {"steps": 2000, "lr": 1e-3, "light_pairs": 2, "light_weight": 30},
+                     "from scratch, 2000 steps at v2's lr, light consistency 30"),
+    "Ls30V10": ("scratch_Ls30", {"steps": 200, "light_pairs": 2, "light_weight": 30, "view_weight": 10},
+                "200 steps on from scratch_Ls30, + view consistency 10"),
+    "Ls30V30": ("scratch_Ls30", {"steps": 200, "light_pairs": 2, "light_weight": 30, "view_weight": 30},
+                "200 steps on from scratch_Ls30, + view consistency 30"),
+    "scratch_L30V10": ("", {"light_pairs": 2, "light_weight": 30, "view_weight": 10},
+                       "from scratch, v2's 3000 steps, light consistency 30 + view consistency 10 (v3)"),
 }
 
 
@@ -79,31 +88,47 @@ def main() -> int:
         out["median_noise_distance"] = float(np.median(np.linalg.norm(_normed(e1, c) - _normed(e2, c), axis=1)))
         return out
 
-    shipped = get_encoder("embedded").fingerprint
-    rows = {"shipped": ({}, "the shipped encoder", checks("embedded"))}
-    for name in a.variants:
-        over, what = VARIANTS[name]
+    def fingerprint(folder: Path) -> str:
+        return get_encoder(f"embedded:{folder}").fingerprint
+
+    def train(name: str, cfg: EncoderTrainConfig, init: str) -> dict:
+        # reuse a run trained from the same start weights; the checks are always recomputed
         meta_path = runs / name / "train.json"
         meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-        if meta.get("init_weights") != shipped:  # not trained yet, or from other shipped weights
-            cfg = load_config(EncoderTrainConfig, REPO / "configs" / "render_encoder.toml", {**WARM, **over})
+        if meta.get("init_weights") != init or not (runs / name / "encoder.pt").is_file():
             s = train_render_encoder(cfg, runs / name, log=print)
-            meta = {"train_seconds": s["wall_seconds"], "init_weights": shipped}
+            meta = {"train_seconds": s["wall_seconds"], "init_weights": init}
             atomic_write_text(meta_path, json.dumps(meta, indent=1))
-        res = {**checks(f"embedded:{runs / name}"), **meta}  # checks are cheap: always recomputed
-        rows[name] = (over, what, res)
-        print(name, {k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()})
+        return meta
 
-    lines = ["# Embedded encoder: light invariance against edit sensitivity", "",
-             "Generated by `scripts/encoder_light_study.py` (every variant but `scratch_Ls30` warm-starts from the shipped "
-             f"weights: `configs/render_encoder.toml` + {json.dumps({k: v for k, v in WARM.items() if k != 'init_from'})} "
-             "+ the overrides shown; checks of `mi_lego/encoders/validation.py`, 96 px).", "",
-             "| variant | overrides | 1. Spearman | 1'. unnormalised | 2. light / face | 3. nose / light (>= 3) "
-             "| 4. retrieval (>= 0.9) | light dist | nose dist | noise dist |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, (over, what, r) in rows.items():
+    base = {**train("v2", load_config(EncoderTrainConfig, BASE_CONFIG), "random"), **checks(f"embedded:{runs / 'v2'}")}
+    rows = {"v2": ("", {}, "v2, the start of the warm variants (`configs/render_encoder_v2.toml`)", base)}
+    for name in a.variants:
+        start, over, what = VARIANTS[name]
+        if start and start not in rows:
+            raise SystemExit(f"variant {name} starts from {start}: list {start} before it")
+        init = fingerprint(runs / start) if start else "random"
+        extra = {**WARM, "init_from": str(runs / start / "encoder.pt")} if start else {"init_from": ""}
+        meta = train(name, load_config(EncoderTrainConfig, BASE_CONFIG, {**extra, **over}), init)
+        res = {**checks(f"embedded:{runs / name}"), **meta}
+        rows[name] = (start, over, what, res)
+        print(name, {k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()})
+    shipped = get_encoder("embedded")
+    same = [n for n in rows if fingerprint(runs / n) == shipped.fingerprint]
+    rows["shipped"] = ("", {}, "the shipped encoder" + (f" (the same weights as {same[0]})" if same else
+                                                       " (`configs/render_encoder.toml`)"), checks("embedded"))
+
+    lines = ["# Embedded encoder: light invariance, view invariance and edit sensitivity", "",
+             "Generated by `scripts/encoder_light_study.py`: each variant trains with `configs/render_encoder_v2.toml` "
+             "+ the overrides shown, from the start shown (a warm start adds "
+             f"{json.dumps(WARM)} unless overridden); checks of `mi_lego/encoders/validation.py`, 96 px.", "",
+             "| variant | start | overrides | 1. Spearman | 1'. unnormalised | 2. light / face | 3. nose / light (>= 3) "
+             "| 4. retrieval (>= 0.9) | light dist | nose dist | noise dist |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, (start, over, what, r) in rows.items():
         ok = passes(r)
         mark = lambda k, fmt: (fmt % r[k]) + (" ✓" if ok[k] else " ✗")
-        lines.append(f"| {name}: {what} | `{json.dumps(over) if over else '-'}` | {mark('spearman', '%.3f')} | "
+        lines.append(f"| {name}: {what} | {start or '-'} | `{json.dumps(over) if over else '-'}` | "
+                     f"{mark('spearman', '%.3f')} | "
                      f"{r['spearman_unnormalised']:.3f} | {mark('light_ratio', '%.4f')} | "
                      f"{mark('edit_over_light', '%.2f')} | {mark('cross_view_retrieval', '%.2f')} | "
                      f"{r['median_light_distance']:.4f} | {r['median_nose_distance']:.4f} | "
@@ -111,7 +136,9 @@ def main() -> int:
     lines += ["", f"Bars: {json.dumps(BARS)}. Distances are medians in the checks' centred, L2-normalised "
               "embedding: light = one face under two light draws (same sampler seed), nose = the nose edit, "
               "noise = one face rendered with two sampler seeds (same light; the checks use one seed, so "
-              f"this noise cancels there). Variants start from the shipped weights ({shipped}).", "",
+              "this noise cancels there). Weights (first 12 hex digits of their SHA-256): "
+              + ", ".join(f"{n} `{fingerprint(runs / n)}`" for n in rows if n != "shipped")
+              + f", shipped `{shipped.fingerprint}`.", "",
               f"Wall time {time.time() - t0:.0f} s (variants already in `{Path(a.runs).relative_to(REPO) if Path(a.runs).is_relative_to(REPO) else a.runs}` "
               "are reused). Versions: " + json.dumps(package_versions()) + ".",
               f"Machine: {json.dumps(machine_info())}."]
@@ -119,8 +146,11 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
     atomic_write_text(out.with_suffix(".json"), json.dumps({"script": "scripts/encoder_light_study.py", "warm": WARM,
-                                                            "rows": {k: {"overrides": o, "what": w, "checks": r}
-                                                                     for k, (o, w, r) in rows.items()}}, indent=1))
+                                                            "base_config": str(BASE_CONFIG.relative_to(REPO)),
+                                                            "rows": {k: {"start": st, "overrides": o, "what": w,
+                                                                         "checks": r}
+                                                                     for k, (st, o, w, r) in rows.items()}},
+                                                           indent=1))
     print(f"wrote {out.with_suffix('.md')}")
     return 0
 

@@ -50,7 +50,8 @@ def ip_rank_share(emb_out: torch.Tensor, emb_tg: torch.Tensor) -> float:
         return float("nan")
     own = sim.diag()[:, None]
     mask = ~torch.eye(n, dtype=torch.bool)
-    return float((own > sim)[mask].float().mean())
+    # a count ratio in float64: a float32 mean makes 81 / 90 = 0.8999999762 and fails ">= 0.9"
+    return int((own > sim)[mask].sum()) / int(mask.sum())
 
 
 def score(encoder, renderer, outputs, exemplar, targets, dlib=None) -> dict:

@@ -5,13 +5,16 @@
         [--steps N] [--set KEY=VALUE ...] [--resume] [--max-minutes M] [--ship]
 
 Renders random faces on the fly with scenes/encoder.xml (see mi_lego.encoders.training for
-the objective and why). ``--ship`` copies the weights + config into the package assets and
-runs the validation (scripts/validate_encoders.py) so its numbers sit next to them.
+the objective and why). ``--ship`` copies the weights + config into the package assets, runs
+the validation (scripts/validate_encoders.py -> results/encoder_validation.md) and records its
+numbers in the assets' config.json. ``--resume --ship`` on a finished run ships it without
+training again.
 """
 
 import argparse
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -22,6 +25,7 @@ from mi_lego.cli import parse_set  # noqa: E402
 from mi_lego.config import load_config  # noqa: E402
 from mi_lego.encoders.embedded import ASSET_DIR  # noqa: E402
 from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
+from mi_lego.io import atomic_write_text, machine_info  # noqa: E402
 
 
 def main() -> int:
@@ -45,6 +49,16 @@ def main() -> int:
         ASSET_DIR.mkdir(parents=True, exist_ok=True)
         for name in ("encoder.pt", "config.json", "config.resolved.toml", "log.jsonl"):
             shutil.copyfile(Path(a.out) / name, ASSET_DIR / name)
+        subprocess.run([sys.executable, str(REPO / "scripts" / "validate_encoders.py")], check=True)
+        val = json.loads((REPO / "results" / "encoder_validation.json").read_text())
+        meta = json.loads((ASSET_DIR / "config.json").read_text())
+        meta.update({"validation": {"source": "results/encoder_validation.md (scripts/validate_encoders.py)",
+                                    "embedded": val["results"]["embedded"], "bars": val["bars"]},
+                     "data_seed": cfg.seed,
+                     "reproduce": "python scripts/train_render_encoder.py --config "
+                                  f"{Path(a.config).resolve().relative_to(REPO)} --ship",
+                     "machine": machine_info()})
+        atomic_write_text(ASSET_DIR / "config.json", json.dumps(meta, indent=2))
         print(f"shipped to {ASSET_DIR}")
     return 0
 

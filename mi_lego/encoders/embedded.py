@@ -2,12 +2,12 @@
 
 Why a project-trained CNN: pretrained CLIP weights cannot be downloaded on every machine,
 and a user on a fresh machine must still get a working, deterministic result. The network
-is small (about 1.6 M parameters, 6 MB), trained by ``scripts/train_render_encoder.py`` on
+is small (1.10 M parameters, 4.4 MB), trained by ``scripts/train_render_encoder.py`` on
 Mitsuba renders of random faces; its weights, training config, data seed, wall time and
 validation numbers live in ``mi_lego/assets/render_encoder/``.
 
-Input: display sRGB (N, 3, H, W), any H, W (resized to 128 x 128, the training size).
-Output: float32 (N, 256).
+Input: display sRGB (N, 3, H, W), any H, W (resized to the training size, ``size`` in the
+weights' ``config.json``: 96 x 96). Output: float32 (N, 256).
 """
 
 from __future__ import annotations

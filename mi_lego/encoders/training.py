@@ -13,12 +13,15 @@ face model's span, and each batch pairs faces with and without a small edit (har
 Coefficient regression was tried first and learned nothing useful: ICT's identity basis
 is far from orthonormal, so coefficient distance is not geometric distance.
 
-Two optional terms (:func:`encoder_loss`; off in the shipped recipe): light consistency on
-faces re-rendered under a second light (``light_pairs``, ``light_weight``) and an
-edit-displacement term on the hard pairs (``pair_weight``). Measured in
-``results/encoder_light_study.md``: light consistency buys light invariance (check 3 passes
-when trained from scratch with it) with edit sensitivity and cross-view retrieval (check 4
-fails), so it is not shipped.
+Three further terms (:func:`encoder_loss`): light consistency on faces re-rendered under a
+second light (``light_pairs``, ``light_weight``), view consistency across a face's rig views
+(``view_weight``), and an edit-displacement term on the hard pairs (``pair_weight``). The
+regression gives every light and view of a face the same target, so it asks for both
+invariances only implicitly; measured in ``results/encoder_light_study.md``, the explicit
+light term buys light invariance (validation check 3) but, alone, trades away cross-view
+identity (check 4); the view term wins that back. The shipped recipe (v3,
+``configs/render_encoder.toml``) uses both (30 and 10) and passes checks 2, 3 and 4 at the
+cost of some geometric rank fidelity (check 1); the edit-displacement term did not help.
 
 Data depend only on ``(seed, step)``: a resumed run sees exactly the data it would have.
 """
@@ -55,6 +58,7 @@ class EncoderTrainConfig:
     light_weight: float = 0.0      # weight of the light-consistency term on those pairs
     pair_weight: float = 0.0       # weight of the hard pairs' difference term (edit displacement)
     pair_noise: str = "independent"  # "shared": hard-pair copies get their originals' sampler seeds
+    view_weight: float = 0.0       # weight of the view-consistency term (spread of a face's views)
     init_from: str = ""            # warm start from an encoder.pt ("" = random init)
     steps: int = 1500
     lr: float = 2e-3
@@ -133,7 +137,12 @@ def encoder_loss(e: torch.Tensor, t: torch.Tensor, n_views: int, n_faces: int, n
     - edit displacement (``pair_weight``): error of the embedding difference between a face
       and its small-edit copy (same view, same light) against the target difference,
       relative to the target difference's size: a small local edit barely moves the plain
-      regression loss, so without this term its displacement is learned last.
+      regression loss, so without this term its displacement is learned last;
+    - view consistency (``view_weight``): squared distance of each image's embedding from the
+      mean over its face's views (same light), per component. Every face is rendered in all
+      rig views anyway, so it costs no render; it asks explicitly for the view invariance that
+      cross-view retrieval (validation check 4) measures, which the light term alone trades
+      away.
     """
     k = t.shape[1]
     loss = (e - t).square().sum(1).mean() / k
@@ -145,6 +154,8 @@ def encoder_loss(e: torch.Tensor, t: torch.Tensor, n_views: int, n_faces: int, n
         de = ef[n_faces - n_pairs:n_faces] - ef[:n_pairs]
         dt = tf[n_faces - n_pairs:n_faces] - tf[:n_pairs]
         loss = loss + cfg.pair_weight * (de - dt).square().sum() / dt.square().sum().clamp_min(1e-12)
+    if cfg.view_weight > 0:
+        loss = loss + cfg.view_weight * (ef - ef.mean(1, keepdim=True)).square().sum(-1).mean() / k
     return loss
 
 
@@ -187,7 +198,7 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps * cfg.updates_per_step,
                                                 pct_start=0.05)
     ckpt_path = out / "checkpoint.pt"
-    step, elapsed = 0, 0.0
+    step, elapsed, loss_val = 0, 0.0, float("nan")
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         net.load_state_dict(ck["net"])
@@ -195,6 +206,7 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
         sched.load_state_dict(ck["sched"])
         basis = OffsetBasis(ck["basis_mean"], ck["basis"], ck["basis_scale"])
         step, elapsed = ck["step"], ck["elapsed"]
+        loss_val = ck.get("loss", _last_logged_loss(out / "log.jsonl", step))
         log(f"resumed at step {step}")
     else:
         g = _step_generator(cfg.seed, -1)
@@ -203,7 +215,7 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
 
     def save(final: bool = False):
         state = {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-                 "elapsed": elapsed, "basis_mean": basis.mean, "basis": basis.basis, "basis_scale": basis.scale}
+                 "elapsed": elapsed, "loss": loss_val, "basis_mean": basis.mean, "basis": basis.basis, "basis_scale": basis.scale}
         with atomic_path(ckpt_path) as tmp:
             torch.save(state, tmp)
         with atomic_path(out / "encoder.pt") as tmp:
@@ -211,7 +223,6 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
 
     t_start = time.time() - elapsed
     bar = tqdm(total=cfg.steps, initial=step, desc="render encoder", unit="step")
-    loss_val = float("nan")
     with open(out / "log.jsonl", "a") as logf:
         while step < cfg.steps:
             g = _step_generator(cfg.seed, step)
@@ -267,6 +278,17 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
     atomic_write_text(out / "config.json", json.dumps({"arch": cfg.arch, "train": _cfg_dict(cfg),
                                                        "summary": summary}, indent=2))
     return summary
+
+
+def _last_logged_loss(path: Path, step: int) -> float:
+    """The loss logged at ``step`` in ``log.jsonl`` (checkpoints older than the ``loss`` entry)."""
+    loss = float("nan")
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            if rec.get("step") == step:
+                loss = rec["loss"]
+    return loss
 
 
 def _cfg_dict(cfg) -> dict:

@@ -1,6 +1,7 @@
 """The embedded encoder: interface, loading, training loop (tiny), validation checks."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -62,6 +63,10 @@ def test_tiny_training_run_and_resume(tmp_path):
     b = torch.load(tmp_path / "r2" / "encoder.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+    # resuming a finished run trains nothing and keeps its summary (what `--resume --ship` relies on)
+    again = train_render_encoder(cfg, tmp_path / "run", resume=True, log=lambda *_: None)
+    assert again["steps"] == 3 and again["final_loss"] == s["final_loss"]
+    assert all(torch.equal(a[k], v) for k, v in torch.load(tmp_path / "run" / "encoder.pt").items())
     enc = get_encoder(f"embedded:{tmp_path / 'run'}")
     e = enc.embed(torch.rand(2, 32, 32, 3, requires_grad=True))
     assert e.shape == (2, 8) and enc.name.startswith("embedded:")
@@ -88,6 +93,19 @@ def test_loss_terms_vanish_exactly_where_they_should():
     e_flat[3] = e_flat[0]                            # the edit is ignored: relative error 1
     assert encoder_loss(e_flat.flatten(0, 1), t.flatten(0, 1), 2, 4, 1,
                         EncoderTrainConfig(faces_per_step=4, pair_weight=1.0)) > 1.0
+    # view consistency: a shift common to a face's views costs nothing, a view-dependent one does
+    views, plain = EncoderTrainConfig(faces_per_step=4, view_weight=3.0), EncoderTrainConfig(faces_per_step=4)
+    tv = t[:, :1].repeat(1, 2, 1)                    # as in training: every view of a face shares its target
+    e_face = tv.clone()
+    e_face[2] += 0.5                                 # face 2 off target, the same in both views
+    assert encoder_loss(e_face.flatten(0, 1), tv.flatten(0, 1), 2, 4, 1, views) == \
+        encoder_loss(e_face.flatten(0, 1), tv.flatten(0, 1), 2, 4, 1, plain) > 0
+    e_view = tv.clone()
+    e_view[2, 0] += 0.2                              # one view of face 2 moves: spread 0.1 per view
+    reg = encoder_loss(e_view.flatten(0, 1), tv.flatten(0, 1), 2, 4, 1, plain)
+    full = encoder_loss(e_view.flatten(0, 1), tv.flatten(0, 1), 2, 4, 1, views)
+    # 2 of the 10 images are 0.1 from their face's mean in every component
+    torch.testing.assert_close(full - reg, torch.tensor(3.0 * 2 * 0.1 ** 2 / 10))
 
 
 def test_light_pairs_and_shared_pair_noise_train(tmp_path):
@@ -121,3 +139,20 @@ def test_checks_on_the_ceiling(head_model):
     neutral = head_model.neutral.reshape(1, -1)
     r = run_checks(lambda images, verts: verts.reshape(len(verts), -1) - neutral, vs, n_spearman=12)
     assert r["light_ratio"] == 0 and r["cross_view_retrieval"] == 1.0 and r["spearman"] > 0.5
+
+
+@pytest.mark.slow
+def test_shipped_encoder_meets_checks_2_to_4(head_model):
+    """The shipped weights on the full held-out set (about 1 min): the numbers recorded next to
+    them reproduce, and checks 2, 3 and 4 pass (check 1 cannot: see the ceiling above)."""
+    from mi_lego.encoders.embedded import ASSET_DIR
+    from mi_lego.encoders.validation import embed_fn, make_validation_set, passes, run_checks
+
+    rig = Path(__file__).resolve().parents[2] / "scenes" / "encoder.xml"
+    vs = make_validation_set(head_model, str(rig), res=96, threads=2)
+    r = run_checks(embed_fn(EmbeddedEncoder.load()), vs)
+    recorded = json.loads((ASSET_DIR / "config.json").read_text())["validation"]["embedded"]
+    for k in ("spearman", "light_ratio", "edit_over_light", "cross_view_retrieval"):
+        assert r[k] == pytest.approx(recorded[k], rel=1e-3, abs=1e-4), k
+    ok = passes(r)
+    assert ok["light_ratio"] and ok["edit_over_light"] and ok["cross_view_retrieval"]
