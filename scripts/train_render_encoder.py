@@ -28,6 +28,12 @@ from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  
 from mi_lego.io import atomic_write_text, machine_info  # noqa: E402
 
 
+def _shown(path: str) -> str:
+    """``path`` relative to the repository when it lies inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=str(REPO / "configs" / "render_encoder.toml"))
@@ -55,8 +61,7 @@ def main() -> int:
         meta.update({"validation": {"source": "results/encoder_validation.md (scripts/validate_encoders.py)",
                                     "embedded": val["results"]["embedded"], "bars": val["bars"]},
                      "data_seed": cfg.seed,
-                     "reproduce": "python scripts/train_render_encoder.py --config "
-                                  f"{Path(a.config).resolve().relative_to(REPO)} --ship",
+                     "reproduce": f"python scripts/train_render_encoder.py --config {_shown(a.config)} --ship",
                      "machine": machine_info()})
         atomic_write_text(ASSET_DIR / "config.json", json.dumps(meta, indent=2))
         print(f"shipped to {ASSET_DIR}")
