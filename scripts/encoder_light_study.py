@@ -8,9 +8,9 @@ missed. Each variant trains with ``configs/render_encoder_v2.toml`` plus its ove
 the light / edit-pair / view terms of ``mi_lego.encoders.training.encoder_loss``, either from
 a random init (about 50 min) or on from other weights (v2, the encoder shipped before v3, or
 an earlier variant), then runs the four checks of ``mi_lego.encoders.validation`` on the same
-held-out set as ``scripts/validate_encoders.py``. A variant already trained from the same
-start weights (``runs/encoder_light/<name>/train.json``) is not trained again; the checks are
-always recomputed.
+held-out set as ``scripts/validate_encoders.py``. A variant already trained with the same
+recipe from the same start weights (``runs/encoder_light/<name>/config.json``, ``train.json``)
+is not trained again; the checks are always recomputed.
 """
 
 import argparse
@@ -25,7 +25,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from mi_lego.config import load_config  # noqa: E402
+from mi_lego.config import from_dict, load_config, to_dict  # noqa: E402
 from mi_lego.encoders import get_encoder  # noqa: E402
 from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
 from mi_lego.encoders.validation import BARS, _normed, embed_fn, make_validation_set, passes, run_checks  # noqa: E402,E501
@@ -91,11 +91,18 @@ def main() -> int:
     def fingerprint(folder: Path) -> str:
         return get_encoder(f"embedded:{folder}").fingerprint
 
+    def recipe(cfg: EncoderTrainConfig) -> dict:
+        # what makes two runs the same; thread counts and the start path (its weights are keyed) do not
+        return {k: v for k, v in to_dict(cfg).items()
+                if k not in ("torch_threads", "drjit_threads", "checkpoint_every", "init_from")}
+
     def train(name: str, cfg: EncoderTrainConfig, init: str) -> dict:
-        # reuse a run trained from the same start weights; the checks are always recomputed
-        meta_path = runs / name / "train.json"
+        # reuse a finished run of the same recipe from the same start weights; checks are always recomputed
+        meta_path, cfg_path = runs / name / "train.json", runs / name / "config.json"
         meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-        if meta.get("init_weights") != init or not (runs / name / "encoder.pt").is_file():
+        done = json.loads(cfg_path.read_text())["train"] if cfg_path.is_file() else None
+        if (meta.get("init_weights") != init or done is None
+                or recipe(from_dict(EncoderTrainConfig, done)) != recipe(cfg)):
             s = train_render_encoder(cfg, runs / name, log=print)
             meta = {"train_seconds": s["wall_seconds"], "init_weights": init}
             atomic_write_text(meta_path, json.dumps(meta, indent=1))
