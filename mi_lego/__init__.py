@@ -7,7 +7,12 @@ The package is split by what things are:
 - :mod:`mi_lego.config` dataclass configs from TOML, resolved-config records
 - :mod:`mi_lego.cli`    the ``mi-lego`` command (thin)
 
-Conventions (frame, shapes, configs) are in ``docs/conventions.md``.
+Conventions (frame, shapes, configs) are in ``docs/conventions.md``. Every error the user
+can fix derives from :class:`MiLegoError` (:mod:`mi_lego.errors`).
 """
 
 __version__ = "0.1.0"
+
+from .errors import CheckpointError, MiLegoError  # noqa: E402
+
+__all__ = ["CheckpointError", "MiLegoError", "__version__"]

@@ -15,12 +15,13 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
+from .errors import MiLegoError
 from .io import atomic_write_text, machine_info, package_versions
 
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(MiLegoError, ValueError):
     """A config file or override that does not fit the config dataclass."""
 
 

@@ -74,6 +74,8 @@ def load_style(path: str | os.PathLike) -> Style:
     if not p.is_file():
         raise StyleError(f"{path}: no such style run or checkpoint")
     net, info = load_checkpoint(p)
+    if info["network"] != "SurfaceDeformationNet":
+        raise StyleError(f"{p}: a {info['network']} checkpoint, not a fine-tuned D_T")
     meta = dict(info.get("meta") or {})
     return Style(net.eval(), str(meta.get("style") or p.parent.name), meta, p)
 

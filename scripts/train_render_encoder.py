@@ -25,6 +25,7 @@ from mi_lego.cli import parse_set  # noqa: E402
 from mi_lego.config import load_config  # noqa: E402
 from mi_lego.encoders.embedded import ASSET_DIR  # noqa: E402
 from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
+from mi_lego.errors import MiLegoError  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info  # noqa: E402
 
 
@@ -48,8 +49,12 @@ def main() -> int:
     a = p.parse_args()
     over = parse_set(a.set)
     cfg = load_config(EncoderTrainConfig, a.config, {**over, "steps": a.steps, "seed": a.seed})
-    summary = train_render_encoder(cfg, a.out, resume=a.resume,
-                                   max_seconds=None if a.max_minutes is None else a.max_minutes * 60)
+    try:
+        summary = train_render_encoder(cfg, a.out, resume=a.resume,
+                                       max_seconds=None if a.max_minutes is None else a.max_minutes * 60)
+    except MiLegoError as e:  # e.g. a --resume checkpoint that is not one: one line, no traceback
+        print(f"train_render_encoder: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(summary, indent=2))
     if a.ship:
         ASSET_DIR.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,8 @@
 
 Each module in :data:`COMMAND_MODULES` has ``register(subparsers)``, which adds its
 subcommands with ``set_defaults(func=...)``. The functions parse nothing themselves and
-call the library; errors the user can fix are printed as one line (exit 2).
+call the library; errors the user can fix (:class:`mi_lego.errors.MiLegoError`) are printed
+as one line (exit 2).
 """
 
 from __future__ import annotations
@@ -11,10 +12,12 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego")
+from ..errors import MiLegoError
+
+COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego", "batch")
 
 
-class CLIError(Exception):
+class CLIError(MiLegoError):
     """An error to print as one line, without a traceback."""
 
 
@@ -45,16 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
-    from ..config import ConfigError
-    from ..encoders import EncoderError
-    from ..face import DataNotFoundError, FaceModelError
-    from ..mesh import MeshError
-    from ..render.errors import RenderError
-
-    return (CLIError, ConfigError, DataNotFoundError, EncoderError, FaceModelError, MeshError, RenderError)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -63,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if args.command is None else 2
     try:
         rc = args.func(args)
-    except _user_errors() as e:
+    except MiLegoError as e:  # every error the user can fix (mi_lego.errors)
         print(f"mi-lego {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

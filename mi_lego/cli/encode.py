@@ -50,7 +50,6 @@ def train_mage(args) -> int:
 
     from ..config import load_config
     from ..encode.train import TrainMageConfig, run_train_mage
-    from ..nets import CheckpointError
 
     overrides = {**_parse_set(args.set), "base": args.base, "steps": args.steps, "seed": args.seed,
                  "num_threads": args.threads}
@@ -61,19 +60,16 @@ def train_mage(args) -> int:
 
     from ..encode.train import attach_base_to_checkpoint
 
-    try:
-        if args.attach_only:
-            if not cfg.base:
-                raise CLIError("--attach-only needs --base")
-            try:
-                path = attach_base_to_checkpoint(Path(args.out) / "model.pt", cfg.base)
-            except ValueError as e:
-                raise CLIError(str(e)) from None
-            print(f"attached {cfg.base}'s mapping networks to {path}")
-            return 0
-        summary = run_train_mage(cfg, args.out, resume=args.resume)
-    except CheckpointError as e:
-        raise CLIError(str(e)) from None
+    if args.attach_only:
+        if not cfg.base:
+            raise CLIError("--attach-only needs --base")
+        try:
+            path = attach_base_to_checkpoint(Path(args.out) / "model.pt", cfg.base)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        print(f"attached {cfg.base}'s mapping networks to {path}")
+        return 0
+    summary = run_train_mage(cfg, args.out, resume=args.resume)
     print(json.dumps({k: summary[k] for k in ("steps", "final_loss", "wall_s", "val", "has_mapping")}, indent=2))
     print(f"wrote {args.out}/model.pt")
     return 0
@@ -89,13 +85,9 @@ def encode(args) -> int:
     from ..encode import load_mage
     from ..io import atomic_path, atomic_write_text
     from ..mesh import load_mesh
-    from ..nets import CheckpointError
 
     mesh = load_mesh(args.mesh)
-    try:
-        model = load_mage(args.model)
-    except CheckpointError as e:
-        raise CLIError(str(e)) from None
+    model = load_mage(args.model)
     try:
         z, info = model.encode(mesh.verts, mesh.faces, cache_dir=args.cache_dir, return_info=True)
     except RuntimeError as e:  # e.g. a coefficients MAGE without D_S's mapping networks

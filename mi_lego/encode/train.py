@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, to_dict, write_resolved
+from ..errors import RESUME_HINT, checkpoint_content
 from ..io import atomic_write_text
 from .mage import MAGE, MageConfig
 
@@ -417,6 +418,10 @@ def run_train_mage(cfg: TrainMageConfig, out_dir: str | Path, resume: bool = Fal
         cfg.validate()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "ckpt_last.pt"
+    if resume and not ckpt_path.is_file():
+        raise ConfigError(f"--resume: {ckpt_path} not found")
+    ck = read_checkpoint(ckpt_path, RESUME_HINT, resume=True) if resume else None  # fails before the set-up
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     face = face if face is not None else FaceModel(cfg.region)
@@ -432,22 +437,19 @@ def run_train_mage(cfg: TrainMageConfig, out_dir: str | Path, resume: bool = Fal
     mage.set_output_stats(*output_stats(base, face, cfg))
     opt = torch.optim.Adam(mage.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, wall_before = 0, 0.0
-    ckpt_path = out / "ckpt_last.pt"
     traj = {k: v for k, v in to_dict(cfg).items() if k not in _RESUME_FREE}
     if resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"--resume: {ckpt_path} not found")
-        ck = read_checkpoint(ckpt_path)
-        saved = {k: v for k, v in ck["meta"]["config"].items() if k not in _RESUME_FREE}
-        saved["kinds"] = tuple(saved.get("kinds", ()))
-        traj_cmp = {**traj, "kinds": tuple(traj["kinds"])}
-        if saved != traj_cmp:
-            diff = sorted(k for k in set(saved) | set(traj_cmp) if saved.get(k) != traj_cmp.get(k))
-            raise ConfigError(f"--resume: config differs from the checkpoint's in {diff}")
-        mage.load_state_dict(ck["state_dict"])
-        opt.load_state_dict(ck["resume"]["optimizer"])
-        set_rng_state(ck["resume"]["rng"])
-        start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
+        with checkpoint_content(ckpt_path, RESUME_HINT):
+            saved = {k: v for k, v in ck["meta"]["config"].items() if k not in _RESUME_FREE}
+            saved["kinds"] = tuple(saved.get("kinds", ()))
+            traj_cmp = {**traj, "kinds": tuple(traj["kinds"])}
+            if saved != traj_cmp:
+                diff = sorted(k for k in set(saved) | set(traj_cmp) if saved.get(k) != traj_cmp.get(k))
+                raise ConfigError(f"--resume: config differs from the checkpoint's in {diff}")
+            mage.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["resume"]["optimizer"])
+            set_rng_state(ck["resume"]["rng"])
+            start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
     readout_report = None
     if mage.readout is not None and not resume:
         readout_report = fit_linear_readout(mage, cfg, face, progress=cfg.progress)

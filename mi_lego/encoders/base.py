@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import MiLegoError
 from .colour import linear_to_srgb
 
 
-class EncoderError(RuntimeError):
+class EncoderError(MiLegoError, RuntimeError):
     """An encoder that cannot be built (missing weights, bad spec); the message says what to do."""
 
 

@@ -15,11 +15,13 @@ that (off by default).
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
+from ..errors import load_error_reason
 from .base import EncoderError, ImageEncoder
 
 _HOWTO = ("On a machine with internet, run\n"
@@ -85,8 +87,9 @@ class ClipEncoder(ImageEncoder):
         quick = bool(tag and open_clip.get_pretrained_cfg(model, tag).get("quick_gelu"))
         try:
             clip = open_clip.create_model(model, pretrained=pretrained, force_quick_gelu=quick)
-        except (RuntimeError, KeyError, ValueError, OSError) as e:
-            raise EncoderError(f"could not load CLIP {model} weights from {pretrained}: {e}") from None
+        except (RuntimeError, KeyError, ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
+            # open_clip loads with weights_only=True; the reason drops torch's advice to load unsafely
+            raise EncoderError(f"{pretrained}: could not load CLIP {model} weights ({load_error_reason(e)})") from None
         self.visual = clip.visual
         del clip
         pre = getattr(self.visual, "preprocess_cfg", None) or {}

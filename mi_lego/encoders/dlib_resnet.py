@@ -23,11 +23,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import MiLegoError
+
 #: dlib ``input_rgb_image``: (pixel - mean) / 256, per channel (R, G, B)
 INPUT_MEAN = (122.782, 117.001, 104.298)
 
 
-class DlibFormatError(ValueError):
+class DlibFormatError(MiLegoError, ValueError):
     """The file is not the dlib face-recognition ResNet this port expects."""
 
 

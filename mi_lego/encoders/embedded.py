@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import checkpoint_content, load_torch
+from ..nets import register_network
 from .base import EncoderError, ImageEncoder
 
 ASSET_DIR = Path(__file__).resolve().parents[1] / "assets" / "render_encoder"
@@ -55,6 +57,14 @@ class RenderEncoderNet(nn.Module):
         return self.head(F.adaptive_avg_pool2d(x, self.pool).flatten(1))
 
 
+def net_from_arch(arch: dict) -> RenderEncoderNet:
+    """The network of an ``arch`` config (``config.json``'s ``arch``; lists stand for tuples)."""
+    return RenderEncoderNet(**{k: tuple(v) if isinstance(v, list) else v for k, v in arch.items()})
+
+
+register_network("RenderEncoderNet", net_from_arch)
+
+
 class EmbeddedEncoder(ImageEncoder):
     """The shipped render encoder behind the common interface (``name = "embedded"``)."""
 
@@ -73,11 +83,12 @@ class EmbeddedEncoder(ImageEncoder):
         if not ckpt.is_file():
             raise EncoderError(f"embedded encoder weights not found at {ckpt}; they are produced by "
                                "`python scripts/train_render_encoder.py` (or pass --encoder clip:ViT-B-32:PATH)")
-        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        hint = "pass the encoder.pt (or its folder) written by scripts/train_render_encoder.py"
+        state = load_torch(ckpt, hint)
         cfg_path = ckpt.with_name("config.json")
-        arch = json.loads(cfg_path.read_text()).get("arch", {}) if cfg_path.is_file() else {}
-        net = RenderEncoderNet(**{k: tuple(v) if isinstance(v, list) else v for k, v in arch.items()})
-        net.load_state_dict(state)
+        with checkpoint_content(ckpt, hint):
+            net = net_from_arch(json.loads(cfg_path.read_text()).get("arch", {}) if cfg_path.is_file() else {})
+            net.load_state_dict(state)
         enc = cls(net, "embedded" if path is None else f"embedded:{path}")
         enc.fingerprint = hashlib.sha256(ckpt.read_bytes()).hexdigest()[:12]
         return enc

@@ -24,6 +24,9 @@ identity (check 4); the view term wins that back. The shipped recipe (v3,
 cost of some geometric rank fidelity (check 1); the edit-displacement term did not help.
 
 Data depend only on ``(seed, step)``: a resumed run sees exactly the data it would have.
+``checkpoint.pt`` is a :mod:`mi_lego.nets.checkpoint` file (network ``RenderEncoderNet``; its
+``resume`` entry holds the optimizer, scheduler and offset-basis state as tensors and plain
+values), read with ``weights_only=True`` like every checkpoint.
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ from pathlib import Path
 
 import torch
 
+from ..errors import RESUME_HINT, checkpoint_content, load_torch
 from ..io import atomic_path, atomic_write_text
-from .embedded import RenderEncoderNet
+from .embedded import net_from_arch
 
 
 @dataclass
@@ -174,6 +178,7 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
 
     from ..config import write_resolved
     from ..face import FaceModel
+    from ..nets import save_checkpoint
     from ..render import Renderer
     from .colour import linear_to_srgb
 
@@ -189,10 +194,11 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
     model = FaceModel(cfg.region)
     renderer = Renderer(cfg.rig, model.faces, res=cfg.res, spp=cfg.spp, groups=model.vertex_groups,
                         threads=cfg.drjit_threads)
-    arch = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.arch.items()}
-    net = RenderEncoderNet(**arch)
+    net = net_from_arch(cfg.arch)
     if cfg.init_from:
-        net.load_state_dict(torch.load(cfg.init_from, map_location="cpu", weights_only=True))
+        state = load_torch(cfg.init_from)
+        with checkpoint_content(cfg.init_from):
+            net.load_state_dict(state)
     n_pairs = n_hard_pairs(cfg.hard_pair_share, cfg.faces_per_step)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps * cfg.updates_per_step,
@@ -200,24 +206,27 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
     ckpt_path = out / "checkpoint.pt"
     step, elapsed, loss_val = 0, 0.0, float("nan")
     if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        net.load_state_dict(ck["net"])
-        opt.load_state_dict(ck["opt"])
-        sched.load_state_dict(ck["sched"])
-        basis = OffsetBasis(ck["basis_mean"], ck["basis"], ck["basis_scale"])
-        step, elapsed = ck["step"], ck["elapsed"]
-        loss_val = ck.get("loss", _last_logged_loss(out / "log.jsonl", step))
+        ck = _read_resume(ckpt_path)
+        with checkpoint_content(ckpt_path, RESUME_HINT):
+            net.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["resume"]["optimizer"])
+            sched.load_state_dict(ck["resume"]["scheduler"])
+            b = ck["resume"]["basis"]
+            basis = OffsetBasis(b["mean"], b["basis"], b["scale"])
+            step, elapsed, loss_val = int(ck["step"]), float(ck["meta"]["elapsed"]), ck["meta"].get("loss")
+        if loss_val is None:
+            loss_val = _last_logged_loss(out / "log.jsonl", step)
         log(f"resumed at step {step}")
     else:
         g = _step_generator(cfg.seed, -1)
         basis = OffsetBasis.fit(sample_faces(model, cfg.basis_faces, g, cfg), cfg.n_basis)
     write_resolved(cfg, out, seeds={"seed": cfg.seed})
 
-    def save(final: bool = False):
-        state = {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-                 "elapsed": elapsed, "loss": loss_val, "basis_mean": basis.mean, "basis": basis.basis, "basis_scale": basis.scale}
-        with atomic_path(ckpt_path) as tmp:
-            torch.save(state, tmp)
+    def save():
+        save_checkpoint(ckpt_path, net, cfg.arch, network="RenderEncoderNet", step=step,
+                        meta={"elapsed": elapsed, "loss": loss_val},
+                        resume={"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                "basis": {"mean": basis.mean, "basis": basis.basis, "scale": basis.scale}})
         with atomic_path(out / "encoder.pt") as tmp:
             torch.save(net.state_dict(), tmp)
 
@@ -278,6 +287,21 @@ def train_render_encoder(cfg: EncoderTrainConfig, out: str | Path, resume: bool 
     atomic_write_text(out / "config.json", json.dumps({"arch": cfg.arch, "train": _cfg_dict(cfg),
                                                        "summary": summary}, indent=2))
     return summary
+
+
+def _read_resume(path: Path) -> dict:
+    """``checkpoint.pt`` as a checkpoint dict; files of the format before it (keys ``net``, ``opt``,
+    ``sched``, ``basis*``: tensors and plain values too, so they load safely) are converted."""
+    from ..nets.checkpoint import FORMAT, check_checkpoint
+
+    ck = load_torch(path, RESUME_HINT)
+    if isinstance(ck, dict) and "net" in ck and "format" not in ck:
+        with checkpoint_content(path, RESUME_HINT):
+            ck = {"format": FORMAT, "state_dict": ck["net"], "step": ck["step"],
+                  "meta": {"elapsed": ck["elapsed"], "loss": ck.get("loss")},
+                  "resume": {"optimizer": ck["opt"], "scheduler": ck["sched"],
+                             "basis": {"mean": ck["basis_mean"], "basis": ck["basis"], "scale": ck["basis_scale"]}}}
+    return check_checkpoint(ck, path, RESUME_HINT, resume=True)
 
 
 def _last_logged_loss(path: Path, step: int) -> float:

@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import MiLegoError
 
-class DlibUnavailable(RuntimeError):
+
+class DlibUnavailable(MiLegoError, RuntimeError):
     """dlib or its model files are not installed."""
 
 

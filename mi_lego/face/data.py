@@ -18,6 +18,8 @@ import urllib.request
 import zipfile
 from pathlib import Path
 
+from ..errors import MiLegoError
+
 #: The upstream repository and the commit our converter was checked against.
 UPSTREAM_REPO = "ICT-VGL/ICT-FaceKit"
 UPSTREAM_COMMIT = "da5f95a607f5e6b37755b38d3385d7f2853732e5"
@@ -30,7 +32,7 @@ MODEL_FILES = {
 }
 
 
-class DataNotFoundError(FileNotFoundError):
+class DataNotFoundError(MiLegoError, FileNotFoundError):
     """The ICT-FaceKit data folder is missing or incomplete."""
 
 

@@ -17,6 +17,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
+from ..errors import MiLegoError
 from .data import DataNotFoundError, data_dir as _data_dir, find_model_file
 
 #: Centre of the neutral head region's bounding box (vertices 0..11247), OBJ units.
@@ -41,7 +42,7 @@ GROUP_RADIUS = {"eye_left": 0.035, "eye_right": 0.035, "nose": 0.035, "mouth": 0
 FACE_SURFACE_VERTS = 9409
 
 
-class FaceModelError(ValueError):
+class FaceModelError(MiLegoError, ValueError):
     """Bad coefficients or an unusable model file."""
 
 

@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import MiLegoError
 from ..io import atomic_path
 
 #: A face whose area is below this fraction of the squared bounding-box diagonal is degenerate.
 ZERO_AREA_REL = 1e-14
 
 
-class MeshError(ValueError):
+class MeshError(MiLegoError, ValueError):
     """A mesh file or array that cannot be used; the message names the file and the problem."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import CheckpointError, DEFAULT_HINT, checkpoint_content, load_torch, not_a_checkpoint
 from ..io import atomic_path, package_versions
 
 FORMAT = "mi-lego-checkpoint"
@@ -28,10 +29,6 @@ FORMAT_VERSION = 1
 
 #: Network class name -> constructor taking the config dict.
 NETWORKS: dict[str, Callable[[dict], nn.Module]] = {}
-
-
-class CheckpointError(ValueError):
-    """A file that is not a readable mi-lego checkpoint."""
 
 
 def register_network(name: str, factory: Callable[[dict], nn.Module]) -> None:
@@ -79,19 +76,22 @@ def save_checkpoint(path: str | os.PathLike, module: nn.Module, config: Mapping[
     return Path(path)
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw checkpoint dict (validated); raises :class:`CheckpointError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for truncated / foreign files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+def read_checkpoint(path: str | os.PathLike, hint: str = DEFAULT_HINT, resume: bool = False) -> dict[str, Any]:
+    """The raw checkpoint dict (loaded safely, validated; with ``resume``, one that has resume
+    state); raises :class:`CheckpointError`."""
+    return check_checkpoint(load_torch(path, hint), path, hint, resume)
+
+
+def check_checkpoint(ck: Any, path: str | os.PathLike, hint: str = DEFAULT_HINT,
+                     resume: bool = False) -> dict[str, Any]:
+    """``ck`` (what :func:`mi_lego.errors.load_torch` read from ``path``) if it is a checkpoint of this format."""
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not an mi-lego checkpoint")
+        raise not_a_checkpoint(path, f"no {FORMAT!r} format entry", hint)
+    if resume and not isinstance(ck.get("resume"), dict):
+        raise not_a_checkpoint(path, "no resume state: a finished model, not a run's checkpoint", hint)
     if ck.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format version {ck['format_version']} is newer than {FORMAT_VERSION}")
+        raise CheckpointError(f"{path}: format version {ck['format_version']} is newer than {FORMAT_VERSION}; "
+                              "update mi-lego to read it")
     return ck
 
 
@@ -102,13 +102,11 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]
     ``meta``, ``resume``).
     """
     ck = read_checkpoint(path)
-    name = ck["network"]
+    name = ck.get("network")
     if name not in NETWORKS:
         raise CheckpointError(f"{path}: unknown network {name!r} (known: {sorted(NETWORKS)})")
-    module = NETWORKS[name](ck["config"])
-    try:
+    with checkpoint_content(path):
+        module = NETWORKS[name](ck["config"])
         module.load_state_dict(ck["state_dict"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not match the config ({e})") from None
     module.eval()
     return module, {k: v for k, v in ck.items() if k != "state_dict"}

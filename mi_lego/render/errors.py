@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from ..errors import MiLegoError
 
-class RenderError(RuntimeError):
+
+class RenderError(MiLegoError, RuntimeError):
     """A rig, renderer or image problem the user can fix (message says how).
 
     Mesh problems (NaN vertices, empty meshes, bad faces) raise

@@ -40,6 +40,7 @@ import torch
 
 from .. import losses as L
 from ..config import ConfigError, to_dict, write_resolved
+from ..errors import RESUME_HINT, checkpoint_content
 from ..io import atomic_path, atomic_write_text
 from ..nets import load_checkpoint, read_checkpoint, rng_state, save_checkpoint, set_rng_state
 
@@ -327,11 +328,15 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    step0, log_path, ck_path = 0, out / "log.jsonl", out / "checkpoint.pt"
+    # a bad checkpoint fails before the set-up
+    ck = read_checkpoint(ck_path, RESUME_HINT, resume=True) if resume and ck_path.is_file() else None
     ds_path = None
     if ds is None:
         ds_path = resolve_ds_path(cfg.ds)
         ds, _ = load_checkpoint(ds_path)
     ds.eval()
+    encoder = encoder if encoder is not None else get_encoder(cfg.encoder)
     ex = exemplar if exemplar is not None else ensure_style(cfg.style)
     if ex.mt is None:
         raise ConfigError(f"style {cfg.style}: M_T is missing")
@@ -339,7 +344,6 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
     if model.n_verts != ex.ms.shape[0]:
         raise ConfigError(f"exemplar has {ex.ms.shape[0]} vertices, face model region {model.region!r} "
                           f"has {model.n_verts}")
-    encoder = encoder if encoder is not None else get_encoder(cfg.encoder)
     points, faces = model.neutral, model.faces
     ms, mt = ex.ms.float(), ex.mt.float()
 
@@ -364,14 +368,12 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         e_fixed = embed(torch.stack([ms, mt]), seed=cfg.seed, jitter_seed=None)
     e_s, e_t = e_fixed[0:1], e_fixed[1:2]
 
-    step0, log_path = 0, out / "log.jsonl"
-    ck_path = out / "checkpoint.pt"
-    if resume and ck_path.is_file():
-        ck = read_checkpoint(ck_path)
-        dt.load_state_dict(ck["state_dict"])
-        opt.load_state_dict(ck["resume"]["optimizer"])
-        set_rng_state(ck["resume"]["rng"])
-        step0 = int(ck["step"])
+    if ck is not None:
+        with checkpoint_content(ck_path, RESUME_HINT):
+            dt.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["resume"]["optimizer"])
+            set_rng_state(ck["resume"]["rng"])
+            step0 = int(ck["step"])
         if log_path.is_file():  # drop log lines written after the checkpoint
             keep = [x for x in log_path.read_text().splitlines() if x.strip() and json.loads(x)["step"] < step0]
             atomic_write_text(log_path, "".join(k + "\n" for k in keep))

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
+from ..errors import RESUME_HINT, checkpoint_content
 from ..mesh import interpolate_barycentric, sample_surface
 from .sampling import sample_coefficients
 
@@ -209,10 +210,11 @@ def linear_basis_init(net, face, seed: int = 0, steps: int = 2000, lr: float = 1
     if resume:
         from ..nets import read_checkpoint
 
-        ck = read_checkpoint(checkpoint)
-        net.load_state_dict(ck["state_dict"])
-        opt.load_state_dict(ck["resume"]["optimizer"])
-        start, wall0, rmse0 = int(ck["step"]), float(ck["meta"]["wall_s"]), float(ck["meta"]["fit_rmse_start"])
+        ck = read_checkpoint(checkpoint, RESUME_HINT, resume=True)
+        with checkpoint_content(checkpoint, RESUME_HINT):
+            net.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["resume"]["optimizer"])
+            start, wall0, rmse0 = int(ck["step"]), float(ck["meta"]["wall_s"]), float(ck["meta"]["fit_rmse_start"])
         t0 = time.perf_counter()
     else:
         _, rmse0 = residual()

@@ -24,6 +24,7 @@ from typing import Callable
 import torch
 
 from ..config import ConfigError, to_dict, write_resolved
+from ..errors import RESUME_HINT, checkpoint_content
 from ..io import atomic_write_text
 from ..nets import NetConfig, SurfaceDeformationNet, read_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .sampling import SAMPLING_MODES, query_points, sample_coefficients
@@ -145,15 +146,17 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
     if resume and not init_resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"--resume: {ckpt_path} not found")
-        ck = read_checkpoint(ckpt_path)
-        _check_same_trajectory(ck["meta"]["config"], cfg)
-        net.load_state_dict(ck["state_dict"])
-        opt.load_state_dict(ck["resume"]["optimizer"])
-        set_rng_state(ck["resume"]["rng"])
-        start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
+        ck = read_checkpoint(ckpt_path, RESUME_HINT, resume=True)
+        with checkpoint_content(ckpt_path, RESUME_HINT):
+            _check_same_trajectory(ck["meta"]["config"], cfg)
+            net.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["resume"]["optimizer"])
+            set_rng_state(ck["resume"]["rng"])
+            start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
         _truncate_log(out / "log.jsonl", start)
     if init_resume:
-        _check_same_trajectory(read_checkpoint(init_ckpt)["meta"]["config"], cfg)
+        with checkpoint_content(init_ckpt, RESUME_HINT):
+            _check_same_trajectory(read_checkpoint(init_ckpt, RESUME_HINT, resume=True)["meta"]["config"], cfg)
     write_resolved(cfg, out, seeds={"seed": cfg.seed},
                    extra={"resumed_from_step": start, "n_query_points": _n_points(cfg, face)})
     init_stats = None

@@ -72,6 +72,34 @@ def test_tiny_training_run_and_resume(tmp_path):
     assert e.shape == (2, 8) and enc.name.startswith("embedded:")
 
 
+def test_checkpoint_is_a_safe_checkpoint_and_old_files_resume(tmp_path):
+    """checkpoint.pt loads with weights_only=True (tensors and plain values only); a file of the
+    format before it (keys net / opt / sched / basis*) still resumes, to the same weights."""
+    import shutil
+
+    from mi_lego.nets import load_checkpoint, read_checkpoint
+
+    cfg = EncoderTrainConfig(**TINY)
+    train_render_encoder(cfg, tmp_path / "new", log=lambda *_: None, max_seconds=0.0)  # stops after step 1
+    ck = torch.load(tmp_path / "new" / "checkpoint.pt", weights_only=True)
+    assert read_checkpoint(tmp_path / "new" / "checkpoint.pt", resume=True)["step"] == 1
+    assert ck["format"] == "mi-lego-checkpoint" and ck["network"] == "RenderEncoderNet" and ck["step"] == 1
+    assert set(ck["resume"]) == {"optimizer", "scheduler", "basis"} and ck["meta"]["loss"] == ck["meta"]["loss"]
+    net, _ = load_checkpoint(tmp_path / "new" / "checkpoint.pt")
+    shipped = torch.load(tmp_path / "new" / "encoder.pt", weights_only=True)
+    assert all(torch.equal(v, shipped[k]) for k, v in net.state_dict().items())
+    shutil.copytree(tmp_path / "new", tmp_path / "old")
+    r, b = ck["resume"], ck["resume"]["basis"]
+    torch.save({"net": ck["state_dict"], "opt": r["optimizer"], "sched": r["scheduler"], "step": ck["step"],
+                "elapsed": ck["meta"]["elapsed"], "loss": ck["meta"]["loss"], "basis_mean": b["mean"],
+                "basis": b["basis"], "basis_scale": b["scale"]}, tmp_path / "old" / "checkpoint.pt")
+    for run in ("new", "old"):
+        assert train_render_encoder(cfg, tmp_path / run, resume=True, log=lambda *_: None)["steps"] == 3
+    a, b = (torch.load(tmp_path / run / "encoder.pt", weights_only=True) for run in ("new", "old"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert read_checkpoint(tmp_path / "old" / "checkpoint.pt", resume=True)["step"] == 3  # rewritten as new
+
+
 def test_loss_terms_vanish_exactly_where_they_should():
     # 4 faces x 2 views, the last one an edited copy of the first (n_pairs = 1), + 1 light pair
     cfg = EncoderTrainConfig(faces_per_step=4, light_pairs=1, light_weight=10.0, pair_weight=2.0)

@@ -93,10 +93,10 @@ def test_checkpoint_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="not a readable"):
+    with pytest.raises(CheckpointError, match="not a mi-lego checkpoint"):
         read_checkpoint(bad)
     torch.save({"a": 1}, tmp_path / "foreign.pt")
-    with pytest.raises(CheckpointError, match="not an mi-lego"):
+    with pytest.raises(CheckpointError, match="not a mi-lego checkpoint .no .mi-lego-checkpoint. format"):
         read_checkpoint(tmp_path / "foreign.pt")
 
 
