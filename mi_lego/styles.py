@@ -150,7 +150,8 @@ def read_recipe(path: str | os.PathLike) -> dict[str, Any]:
     Each ``[[edit]]``: ``region`` (a landmark group of ``FaceModel.landmark_groups``, e.g.
     ``eye_left``, ``nose``, ``jaw``, or ``cranium``), ``op`` (:data:`EDIT_OPS`), ``factor``
     (scale; float, or [fx, fy, fz] for ``scale_axis``), ``axis`` (``scale_axis``: x|y|z),
-    ``offset`` ([dx, dy, dz], ``translate``), ``pivot`` (``centroid`` | ``min`` | ``max``
+    ``landmarks`` (optional explicit landmark indices for the handle, e.g. ``[6, 7, 8, 9, 10]``
+    for the chin; ``region`` is then a label), ``offset`` ([dx, dy, dz], ``translate``), ``pivot`` (``centroid`` | ``min`` | ``max``
     along ``axis`` | [x, y, z]), ``core`` (handle radius, normalised units), ``falloff``
     (band width beyond the handle).
     """
@@ -195,11 +196,22 @@ def _operators(verts: np.ndarray, faces: np.ndarray):
     return Q, m
 
 
-def handle_vertices(verts: np.ndarray, region: str, core: float, model) -> np.ndarray:
+def handle_vertices(verts: np.ndarray, region: str, core: float, model,
+                    landmarks: list[int] | None = None) -> np.ndarray:
     """Indices (int64) of the handle of an edit: vertices within ``core`` of the region's landmarks.
 
-    ``cranium``: vertices above the brows by more than ``core`` (y up)."""
+    ``cranium``: vertices above the brows by more than ``core`` (y up). ``landmarks``: explicit
+    iBUG-68 landmark indices (0..67) instead of the region's group (e.g. the chin, 6..10);
+    ``region`` is then only a label."""
     lm = model.landmarks.numpy()
+    if landmarks is not None:
+        idx = np.asarray(landmarks, np.int64)
+        if idx.ndim != 1 or len(idx) == 0 or idx.min() < 0 or idx.max() >= len(lm):
+            raise ExemplarError(f"edit landmarks {landmarks!r}: give a non-empty list of indices 0..{len(lm) - 1}")
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(verts[lm[idx]]).query(verts)
+        return np.nonzero(d <= core)[0]
     if region == "cranium":
         brow_y = verts[lm[model.landmark_groups["brow_left"] + model.landmark_groups["brow_right"]], 1].max()
         return np.nonzero(verts[:, 1] > brow_y + core)[0]
@@ -259,7 +271,7 @@ def sculpt(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Tensor, e
     v = v0.copy()
     for e in edits:
         core, fall = float(e.get("core", 0.04)), float(e.get("falloff", 0.12))
-        h = handle_vertices(v, e["region"], core, model)
+        h = handle_vertices(v, e["region"], core, model, e.get("landmarks"))
         if len(h) == 0:
             raise ExemplarError(f"edit {e}: its handle holds no vertex (increase core)")
         dist, _ = cKDTree(v[h]).query(v)

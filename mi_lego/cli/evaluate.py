@@ -1,4 +1,5 @@
-"""``mi-lego score``: SP / IP of generated meshes with a chosen image encoder."""
+"""``mi-lego score``: SP / IP of generated meshes with a chosen image encoder;
+``mi-lego evaluate``: Table 1 on the ground-truth style benchmark (a Dask task graph)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,56 @@ def register(sub) -> None:
                    help="also ID[dlib]: dlib descriptor distance to the target and cross-view retrieval "
                         "(needs dlib-bin + face_recognition_models)")
     p.set_defaults(func=score)
+
+    e = sub.add_parser("evaluate", help="Table 1: every method on the ground-truth style benchmark (Dask batch)",
+                       description="Runs the (style x target x form x method) grid as resumable tasks and writes "
+                                   "table1.json / table1.md / figures. Rerun the same command to resume.")
+    e.add_argument("--out", default="runs/table1", help="task files and cached fine-tunes (default: %(default)s)")
+    e.add_argument("--results", default=None, help="where table1.* go (default: --out)")
+    e.add_argument("--quick", action="store_true", help="2 styles, 3 identities, 2 forms, no fine-tunes (a minute)")
+    e.add_argument("--styles", nargs="+", help="benchmark styles (default: all eight)")
+    e.add_argument("--methods", nargs="+", help="rows (default: all; see mi_lego.eval.table1.METHODS)")
+    e.add_argument("--forms", nargs="+", help="input forms (default: original loop1 simplified isotropic points)")
+    e.add_argument("--n-identities", type=int, help="held-out identities (default: 10)")
+    e.add_argument("--seed", type=int, help="held-out identities' seed (default: 7000)")
+    e.add_argument("--no-dlib", action="store_true", help="skip ID[dlib]")
+    e.add_argument("--no-encoder-scores", action="store_true", help="skip SP / IP")
+    e.add_argument("--clip", default="", help="also SP / IP with this CLIP spec (clip:MODEL:WEIGHTS, a local checkpoint)")
+    e.add_argument("--lego-dir", default="", help="take the full method's D_T of each style from LEGO_DIR/<style> "
+                                                  "(default: the shipped styles)")
+    e.add_argument("--cached-only", action="store_true",
+                   help="leave out LeGO variants whose fine-tune is not cached instead of fine-tuning them")
+    e.add_argument("--scheduler", default=None,
+                   help="a running dask scheduler (tcp://HOST:PORT), or 'sync' (in-process); default: a local cluster")
+    e.add_argument("--workers", type=int, default=None, help="local cluster workers (default: the CPU count)")
+    e.add_argument("--no-figures", action="store_true", help="skip table1_grid.png / table1_errors.png")
+    e.set_defaults(func=evaluate)
+
+
+def evaluate(args) -> int:
+    import shlex
+    import sys
+
+    from ..eval.table1 import Table1Config, run_table1
+
+    cfg = Table1Config.quick() if args.quick else Table1Config()
+    for name in ("styles", "methods", "forms", "n_identities", "seed"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    cfg.dlib = cfg.dlib and not args.no_dlib
+    cfg.encoder_scores = cfg.encoder_scores and not args.no_encoder_scores
+    cfg.clip = args.clip
+    cfg.lego_dir = args.lego_dir
+    res = run_table1(cfg, args.out, args.results, scheduler=args.scheduler, workers=args.workers,
+                     cached_only=args.cached_only, figures=not args.no_figures,
+                     command="mi-lego " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    where = args.results or args.out
+    for m, s in res["summary"].items():
+        print(f"{m:20s} style fraction {s['all']['style_fraction']:+.3f}   GT error {s['all']['face_mean']:.3f} % diag")
+    for k, e in res["failed"].items():
+        print(f"failed: {k}: {e}")
+    print(f"wrote {where}/table1.md, table1.json" + ("" if args.no_figures else ", table1_grid.png, table1_errors.png"))
+    return 1 if res["failed"] else 0
 
 
 def score(args) -> int:

@@ -6,12 +6,12 @@ barycentric sampling, which the networks use.
 
 from .io import Mesh, MeshError, load_mesh, save_mesh, validate_mesh
 from .ops import face_areas, face_normals, interpolate_barycentric, sample_surface, vertex_normals
-from .remesh import (REMESH_KINDS, denormalize, hausdorff, loop_subdivide, mask_crop, normalize_to_frame,
-                     remesh, sample_points, simplify)
+from .remesh import (REMESH_KINDS, denormalize, hausdorff, isotropic_remesh, loop_subdivide, mask_crop,
+                     normalize_to_frame, remesh, sample_points, simplify)
 
 __all__ = [
     "Mesh", "MeshError", "load_mesh", "save_mesh", "validate_mesh",
     "face_areas", "face_normals", "interpolate_barycentric", "sample_surface", "vertex_normals",
-    "REMESH_KINDS", "denormalize", "hausdorff", "loop_subdivide", "mask_crop", "normalize_to_frame",
-    "remesh", "sample_points", "simplify",
+    "REMESH_KINDS", "denormalize", "hausdorff", "isotropic_remesh", "loop_subdivide", "mask_crop",
+    "normalize_to_frame", "remesh", "sample_points", "simplify",
 ]

@@ -5,6 +5,8 @@
 - Quadric simplification (fast-simplification, Fast-Quadric-Mesh-Simplification) to a
   *vertex* ratio.
 - A face-only "mask" crop.
+- Isotropic remeshing (gpytoolbox's ``remesh_botsch``, Botsch & Kobbelt 2004): a new
+  topology with near-uniform edges that shares no vertex with the input.
 - A surface point cloud.
 """
 
@@ -14,7 +16,7 @@ import numpy as np
 
 from .io import MeshError, validate_mesh
 
-REMESH_KINDS = ("loop1", "loop2", "simplify", "mask", "points")
+REMESH_KINDS = ("loop1", "loop2", "simplify", "isotropic", "mask", "points")
 
 
 def loop_subdivide(verts: np.ndarray, faces: np.ndarray, levels: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -44,6 +46,24 @@ def simplify(verts: np.ndarray, faces: np.ndarray, ratio: float = 0.25) -> tuple
     remap = -np.ones(len(v), dtype=np.int64)
     remap[used] = np.arange(len(used))
     return v[used].astype(np.float32), remap[f].astype(np.int64)
+
+
+def isotropic_remesh(verts: np.ndarray, faces: np.ndarray, edge_scale: float = 1.3, iterations: int = 10
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remesh to edges of ``edge_scale`` x the input's mean edge length.
+
+    Split / collapse / flip / tangential-relaxation iterations (gpytoolbox ``remesh_botsch``),
+    boundaries kept. Deterministic. Returns float32 (V', 3), int64 (F', 3); at the default
+    the head (11,248 vertices) becomes about 7,900.
+    """
+    import gpytoolbox
+
+    validate_mesh(verts, faces)
+    v, f = np.asarray(verts, np.float64), np.asarray(faces, np.int32)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    h = float(edge_scale * np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1).mean())
+    V, F = gpytoolbox.remesh_botsch(v, f, int(iterations), h, True)
+    return np.asarray(V, np.float32), np.asarray(F, np.int64)
 
 
 def mask_crop(verts: np.ndarray, faces: np.ndarray, depth: float = 0.55, keep_largest: bool = True
@@ -83,13 +103,16 @@ def sample_points(verts: np.ndarray, faces: np.ndarray, n: int = 5000, seed: int
 
 
 def remesh(verts: np.ndarray, faces: np.ndarray, kind: str, **kw) -> tuple[np.ndarray, np.ndarray | None]:
-    """Dispatch by name: ``loop1``, ``loop2``, ``simplify`` (ratio=0.25), ``mask``, ``points`` (n=5000)."""
+    """Dispatch by name: ``loop1``, ``loop2``, ``simplify`` (ratio=0.25), ``isotropic``
+    (edge_scale=1.3), ``mask``, ``points`` (n=5000)."""
     if kind == "loop1":
         return loop_subdivide(verts, faces, 1)
     if kind == "loop2":
         return loop_subdivide(verts, faces, 2)
     if kind == "simplify":
         return simplify(verts, faces, kw.get("ratio", 0.25))
+    if kind == "isotropic":
+        return isotropic_remesh(verts, faces, kw.get("edge_scale", 1.3))
     if kind == "mask":
         return mask_crop(verts, faces)
     if kind == "points":

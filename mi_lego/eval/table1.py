@@ -1,0 +1,676 @@
+"""Table 1: every method on the ground-truth style benchmark, judged by measures the
+fine-tune never optimises (:mod:`mi_lego.eval.judges`), as a task graph for
+:mod:`mi_lego.batch` (a local Dask cluster, any scheduler, or in-process).
+
+Rows (:data:`METHODS`), each turning a target (any input form) into a stylized face of the
+``head`` topology, and the same pipeline's unstylized face, both in the target's frame:
+
+- ``lego``: ``D_T(c)`` with ``c`` MAGE's encoding of the target, against ``D_S(c)``;
+- ``lego_no-style`` / ``lego_direct-style`` / ``lego_single-view``: the paper's ablations;
+- ``dt``: Deformation Transfer of ``M_S -> M_T`` onto the target mesh itself
+  (:mod:`mi_lego.eval.deformation_transfer`; correspondence: the topology's own for the
+  original form, else MAGE's encoded face; meshes only), against the input;
+- ``offset_encoded``: ``face(c) + (M_T - M_S)``, the naive baseline for any topology;
+- ``offset_true``: ``T + (M_T - M_S)`` (original topology only: the same-topology oracle);
+- ``span``: ``face(c + dc)`` with ``dc`` the identity coefficients of M_T minus those of M_S.
+
+Tasks (keys): ``target.<face>`` (the target's five forms), ``encode.<face>.<form>`` (MAGE),
+``gt.<style>.<face>``, ``finetune.<style>.<variant>`` (cached D_T), ``method.<style>.<method>``
+(outputs + GT judges for every face and form), ``expr.<style>.<method>`` (expression
+preservation), ``identity.<style>`` (ID[dlib] and SP / IP on the original neutral faces).
+:func:`assemble` turns their files into ``table1.json`` and ``table1.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import MiLegoError
+from ..io import atomic_path, atomic_write_text
+from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
+
+REPO = Path(__file__).resolve().parents[2]
+LEGO_VARIANTS = ("none", "no-style", "direct-style", "single-view")
+METHODS = ("lego", "lego_no-style", "lego_direct-style", "lego_single-view", "dt", "offset_encoded",
+           "offset_true", "span")
+#: w_style of the shipped styles (mi_lego/assets/styles/README.md); new styles take 0.0015.
+STYLE_WEIGHT = {"big_cranium": 0.0005, "caricature": 0.001, "short_nose": 0.00025}
+FINETUNE_OVERRIDES = {"iterations": 100, "lr": 1e-5, "w_vert": 20000.0, "embedding_loss": "direction",
+                      "grad_smoothing": 300.0, "progress": False}
+ABLATION = {"none": {}, "no-style": {"style_loss": "none"}, "direct-style": {"style_loss": "direct"},
+            "single-view": {"single_view": True}}
+
+
+class Table1Error(MiLegoError, ValueError):
+    """A Table 1 request that cannot run (unknown style or method); one line."""
+
+
+@dataclass
+class Table1Config:
+    """What Table 1 computes. ``quick``: 2 styles, 3 identities, 2 forms, no fine-tunes."""
+
+    styles: list[str] = field(default_factory=lambda: list(STYLES))
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    forms: list[str] = field(default_factory=lambda: list(FORMS))
+    n_identities: int = 10
+    seed: int = HELD_OUT_SEED
+    expressive: bool = True
+    dlib: bool = True
+    encoder_scores: bool = True
+    encoder: str = "embedded"
+    clip: str = ""                      # a CLIP spec with a local checkpoint (e.g. clip:ViT-B-32@/path.pt)
+    res: int = 128                      # SP / IP render size (eval rig)
+    finetune_dir: str = ""              # cached fine-tunes (default: OUT/finetunes)
+    lego_dir: str = ""                  # the full method's D_T per style from LEGO_DIR/<style> (default: shipped)
+    expression_identities: int = 5      # identities of the expression judge (53 blend shapes each)
+    cached_only: bool = False           # leave out (style, LeGO variant) cells whose D_T is not cached
+
+    @classmethod
+    def quick(cls) -> "Table1Config":
+        return cls(styles=["big_eyes", "wide_jaw"], methods=["lego", "dt", "offset_encoded", "offset_true", "span"],
+                   forms=["original", "simplified"], n_identities=3, expressive=False, dlib=False,
+                   encoder_scores=False, expression_identities=2)
+
+    def validate(self) -> None:
+        for kind, got, known in (("style", self.styles, STYLES), ("method", self.methods, METHODS),
+                                 ("form", self.forms, FORMS)):
+            bad = [x for x in got if x not in known]
+            if bad:
+                raise Table1Error(f"unknown {kind} {bad[0]!r}; choose from {', '.join(known)}")
+        if self.n_identities < 1 or self.expression_identities < 1:
+            raise Table1Error("n_identities and expression_identities must be >= 1")
+
+
+# -- cached per-process resources ------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def _model():
+    from ..face import FaceModel
+
+    return FaceModel("head")
+
+
+@functools.lru_cache(maxsize=1)
+def _masks():
+    from .judges import region_masks
+
+    return region_masks(_model())
+
+
+@functools.lru_cache(maxsize=1)
+def _ds():
+    from ..nets import load_checkpoint
+    from ..train.finetune import DS_ASSET, resolve_ds_path
+
+    return load_checkpoint(resolve_ds_path(DS_ASSET))[0].eval()
+
+
+@functools.lru_cache(maxsize=16)
+def _net(path: str):
+    from ..stylize import load_style
+
+    return load_style(path).net
+
+
+@functools.lru_cache(maxsize=8)
+def _exemplar(style: str):
+    from ..styles import ensure_style
+
+    return ensure_style(style, _model())
+
+
+def _faces(cfg: dict) -> list[dict]:
+    from .benchmark import benchmark_faces
+
+    return benchmark_faces(_model(), cfg["n_identities"], cfg["seed"], cfg["expressive"])
+
+
+def _load(path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _save_npz(path: Path, **arrays) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def _write_json(path: Path, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1, default=float))
+
+
+# -- task functions: fn(config, out_dir, dep_outputs) ------------------------------------------
+def _one_thread(fn):
+    """Run a task with one torch thread: float sums then do not depend on the worker's thread
+    count, so a local cluster, a remote scheduler and ``sync`` write the same numbers."""
+    @functools.wraps(fn)
+    def run(*args, **kw):
+        n = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kw)
+        finally:
+            torch.set_num_threads(n)
+    return run
+
+
+@_one_thread
+def task_target(cfg: dict, out: Path, deps: dict) -> None:
+    """``targets/<face>.npz``: ``verts`` (head topology) and every form's ``<form>_v`` / ``<form>_f``."""
+    from .benchmark import make_form
+
+    model = _model()
+    face = next(f for f in _faces(cfg) if f["name"] == cfg["face"])
+    with torch.no_grad():
+        v = model(face["identity"][None], face["expression"][None])[0].numpy()
+    arrays = {"verts": v, "identity": face["identity"].numpy(), "expression": face["expression"].numpy()}
+    for i, form in enumerate(cfg["forms"]):
+        fv, ff = make_form(v, model.faces.numpy(), form, seed=cfg["seed"] + i)
+        arrays[f"{form}_v"] = fv
+        arrays[f"{form}_f"] = np.zeros((0, 3), np.int64) if ff is None else ff
+    _save_npz(out / f"targets/{cfg['face']}.npz", **arrays)
+
+
+@_one_thread
+def task_encode(cfg: dict, out: Path, deps: dict) -> None:
+    """``encoded/<face>.<form>.npz``: MAGE's identity, expression and the target->model similarity."""
+    from ..stylize import fit_coefficients
+
+    t = _load(deps[f"target.{cfg['face']}"][0])
+    v, f = t[f"{cfg['form']}_v"], t[f"{cfg['form']}_f"]
+    path = out / f"encoded/{cfg['face']}.{cfg['form']}.npz"
+    try:
+        fit = fit_coefficients((v, f if len(f) else None), _model(), method=cfg.get("encode", "mage"))
+    except (MiLegoError, ValueError, RuntimeError) as e:  # one target lost, not the rows of the others
+        _save_npz(path, error=np.asarray(f"encoding failed: {type(e).__name__}: {e}"))
+        return
+    R, tr, s = fit.transform
+    _save_npz(path, identity=fit.identity[0].numpy(), expression=fit.expression[0].numpy(), R=np.asarray(R),
+              t=np.asarray(tr), s=np.float64(s), rms=np.float64(fit.rms))
+
+
+@_one_thread
+def task_gt(cfg: dict, out: Path, deps: dict) -> None:
+    """``gt/<style>.<face>.npz``: ``GT(T)`` (head topology)."""
+    from .benchmark import ground_truth
+
+    t = _load(deps[f"target.{cfg['face']}"][0])
+    _save_npz(out / f"gt/{cfg['style']}.{cfg['face']}.npz", gt=ground_truth(cfg["style"], t["verts"], _model()))
+
+
+def finetune_config(style: str, variant: str) -> dict:
+    """The fine-tune settings of a Table 1 D_T (the shipped styles' recipe + the ablation)."""
+    return {"style": style, **FINETUNE_OVERRIDES, "w_style": STYLE_WEIGHT.get(style, 0.0015), **ABLATION[variant]}
+
+
+def task_finetune(cfg: dict, out: Path, deps: dict) -> None:
+    """``<finetune_dir>/<style>_<variant>/D_T.pt``: fine-tuned when missing (kept across runs)."""
+    from ..train.finetune import FinetuneConfig, finetune
+
+    run = Path(cfg["run"])
+    if not (run / "D_T.pt").is_file():
+        finetune(FinetuneConfig(**cfg["finetune"]), run, resume=(run / "checkpoint.pt").is_file())
+    link = out / f"finetunes/{cfg['style']}_{cfg['variant']}.json"
+    _write_json(link, {"run": str(run), "config": cfg["finetune"]})
+
+
+def style_run(style: str, variant: str, finetune_dir: Path, lego_dir: str = "") -> Path:
+    """The D_T of a style and LeGO variant: for the full method ``lego_dir/<style>`` when given,
+    else the shipped asset; otherwise (and for styles that ship none) the fine-tune cache."""
+    from ..stylize import STYLE_ASSETS
+
+    if variant == "none" and lego_dir:
+        return Path(lego_dir) / style
+    if variant == "none" and (STYLE_ASSETS / style / "D_T.pt").is_file():
+        return STYLE_ASSETS / style
+    return finetune_dir / f"{style}_{variant}"
+
+
+class _Encoded:
+    """An encoding read back: coefficients and the target<->model similarity."""
+
+    def __init__(self, e: dict):
+        self.identity = torch.from_numpy(e["identity"])[None]
+        self.expression = torch.from_numpy(e["expression"])[None]
+        self.R, self.t, self.s = e["R"], e["t"], float(e["s"])
+
+    def to_target(self, v) -> np.ndarray:
+        v = v.numpy() if torch.is_tensor(v) else v
+        return (((np.asarray(v, np.float64) - self.t) / self.s) @ self.R).astype(np.float32)
+
+    def to_model(self, v) -> np.ndarray:
+        return (self.s * (np.asarray(v, np.float64) @ self.R.T) + self.t).astype(np.float32)
+
+
+def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
+    """(stylized, unstylized) float32 (V, 3) of ``method`` for one target form, head topology,
+    target frame; None where the method does not apply (offset_true / dt on other inputs)."""
+    from ..stylize import stylize
+
+    model, ex = _model(), _exemplar(cfg["style"])
+    offset = (ex.mt - ex.ms).numpy()
+    if method.startswith("lego"):
+        pts = model.neutral
+        net = _net(cfg["run"])
+        return (enc.to_target(stylize(net, enc.identity, enc.expression, pts)[0]),
+                enc.to_target(stylize(_ds(), enc.identity, enc.expression, pts)[0]))
+    with torch.no_grad():
+        face = model(enc.identity, enc.expression)[0].numpy()
+    if method == "offset_encoded":
+        return enc.to_target(face + offset), enc.to_target(face)
+    if method == "span":
+        dc = _span_offset(cfg["style"])
+        with torch.no_grad():
+            styl = model(enc.identity + dc[None], enc.expression)[0].numpy()
+        return enc.to_target(styl), enc.to_target(face)
+    if method == "offset_true":
+        return (t["verts"] + offset, t["verts"]) if form == "original" else None
+    if method == "dt":
+        return _dt_outputs(cfg["style"], t, form, enc, face)
+    raise Table1Error(f"unknown method {method!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def _span_offset(style: str) -> torch.Tensor:
+    """Identity coefficients of M_T (least squares on the identity basis) minus those of M_S."""
+    model, ex = _model(), _exemplar(style)
+    A = model.identity_basis.double().T
+    base = model.neutral.double().reshape(-1) + (ex.expression.double() @ model.expression_basis.double())[0]
+    c = torch.linalg.lstsq(A, (ex.mt.double().reshape(-1) - base)[:, None]).solution[:, 0]
+    return (c - ex.identity[0].double()).float()
+
+
+def _dt_outputs(style: str, t: dict, form: str, enc: _Encoded, face_model: np.ndarray):
+    """Deformation Transfer onto the target form's own mesh, read back at the head topology."""
+    from ..fit import _closest_on_mesh
+    from .deformation_transfer import deformation_transfer, dt_markers
+
+    f = t[f"{form}_f"]
+    if len(f) == 0:  # a point cloud: DT needs triangles
+        return None
+    model, ex = _model(), _exemplar(style)
+    v = t[f"{form}_v"]
+    mk = dt_markers(model)
+    src_f = model.faces.numpy()
+    if form == "original":
+        out = deformation_transfer(ex.ms.numpy(), src_f, ex.mt.numpy(), v, f, mk, mk)
+        return out, v
+    reg = enc.to_target(face_model)  # the encoded face, registered onto the target
+    _, tm = _nearest_vertices(reg[mk], v)
+    out = deformation_transfer(ex.ms.numpy(), src_f, ex.mt.numpy(), v, f, mk, tm, registered_src=reg)
+    # read both meshes back at the head-topology positions of the target (its true surface)
+    _, fi, bary = _closest_on_mesh(t["verts"], v, f)
+    back = lambda x: np.einsum("nk,nkd->nd", bary, x[f[fi]]).astype(np.float32)  # noqa: E731
+    return back(out), back(v)
+
+
+def _nearest_vertices(pts: np.ndarray, verts: np.ndarray):
+    from scipy.spatial import cKDTree
+
+    d, i = cKDTree(verts).query(pts)
+    return d, i.astype(np.int64)
+
+
+def _judge(out: np.ndarray, base: np.ndarray, gt: np.ndarray, target: np.ndarray) -> dict:
+    from .judges import diagonal, gt_error, moved_mask, normal_error, style_fraction
+
+    masks = _masks()
+    d_gt = gt - target
+    moved = moved_mask(d_gt, masks["surface"])
+    diag = diagonal(target)
+    sel = {"face": masks["face"], "moved": moved,
+           **{k: masks[k] for k in ("eyes", "nose", "mouth", "jaw", "cranium")}}
+    res = gt_error(out, gt, sel, diag)
+    res["style_fraction"] = style_fraction(out - base, d_gt, masks["surface"])
+    res["style_fraction_moved"] = style_fraction(out - base, d_gt, moved)
+    res["normal_deg"] = normal_error(out, gt, _model().faces, masks["face"])
+    return res
+
+
+@_one_thread
+def task_method(cfg: dict, out: Path, deps: dict) -> None:
+    """``rows/<style>.<method>.json`` (judges per face and form) and ``rows/<style>.<method>.npz``
+    (stylized / unstylized original-form outputs, float32 (N, V, 3), for identity and figures)."""
+    rows, keep_out, keep_base = [], [], []
+    for face in cfg["faces"]:
+        t = _load(deps[f"target.{face}"][0])
+        gt = _load(deps[f"gt.{cfg['style']}.{face}"][0])["gt"]
+        for form in cfg["forms"]:
+            e = _load(deps[f"encode.{face}.{form}"][0])
+            if "error" in e:
+                rows.append({"face": face, "form": form, "applies": False, "error": str(e["error"])})
+                continue
+            enc = _Encoded(e)
+            res = _method_outputs(cfg["method"], cfg, t, form, enc)
+            if res is None:
+                rows.append({"face": face, "form": form, "applies": False})
+                continue
+            o, b = res
+            rows.append({"face": face, "form": form, "applies": True, **_judge(o, b, gt, t["verts"])})
+            if form == "original":
+                keep_out.append(o)
+                keep_base.append(b)
+    key = f"{cfg['style']}.{cfg['method']}"
+    _save_npz(out / f"rows/{key}.npz", out=np.stack(keep_out) if keep_out else np.zeros((0, 0, 3), np.float32),
+              base=np.stack(keep_base) if keep_base else np.zeros((0, 0, 3), np.float32),
+              faces=np.asarray([f for f in cfg["faces"] if "original" in cfg["forms"]]))
+    _write_json(out / f"rows/{key}.json", {"style": cfg["style"], "method": cfg["method"], "rows": rows})
+
+
+@_one_thread
+def task_expression(cfg: dict, out: Path, deps: dict) -> None:
+    """``expr/<style>.<method>.json``: per blend shape displacement ratio D_T / D_S and the
+    inner-lip gap at jawOpen 0.3 / 0.6 / 1.0 (D_T and D_S), on the identities' true coefficients."""
+    from .judges import expression_ratios, lip_gaps
+
+    model = _model()
+    n = min(cfg["expression_identities"], cfg["n_identities"])
+    ids = model.sample_identity(cfg["n_identities"], cfg["seed"], 0.8)[:n]
+    net, pts = _net(cfg["run"]), _face_points()
+    ratios = expression_ratios(net, _ds(), ids, pts, model.n_expression, _ds_amplitude(cfg["n_identities"], cfg["seed"], n))
+    _write_json(out / f"expr/{cfg['style']}.{cfg['method']}.json",
+                {"names": list(model.expression_names), "ratio": ratios.tolist(), "identities": len(ids),
+                 "lip_gap": lip_gaps(net, ids, pts, model).tolist(),
+                 "lip_gap_ds": lip_gaps(_ds(), ids, pts, model).tolist(), "jaw_open": [0.3, 0.6, 1.0]})
+
+
+def _face_points() -> torch.Tensor:
+    """The face region of the template (a prefix of ``head``, so landmarks keep their indices)."""
+    from .judges import FACE_VERTS
+
+    return _model().neutral[:FACE_VERTS]
+
+
+@functools.lru_cache(maxsize=2)
+def _ds_amplitude(n_identities: int, seed: int, n: int) -> np.ndarray:
+    from .judges import expression_amplitude
+
+    model = _model()
+    ids = model.sample_identity(n_identities, seed, 0.8)[:n]
+    return expression_amplitude(_ds(), ids, _face_points(), model.n_expression)
+
+
+@_one_thread
+def task_identity(cfg: dict, out: Path, deps: dict) -> None:
+    """``identity/<style>.json``: ID[dlib] (descriptor distance to the target, cross-view
+    retrieval among the targets) and SP / IP of every method's original-form neutral outputs and of
+    the GT-stylized faces."""
+    from ..render import Renderer
+
+    model = _model()
+    faces = [f for f in cfg["faces"] if f.endswith("_neutral")]
+    targets = torch.from_numpy(np.stack([_load(deps[f"target.{f}"][0])["verts"] for f in faces]))
+    rows = {"gt": torch.from_numpy(np.stack([_load(deps[f"gt.{cfg['style']}.{f}"][0])["gt"] for f in faces]))}
+    for m in cfg["methods"]:
+        r = _load(deps[f"method.{cfg['style']}.{m}"][0])
+        names = list(r["faces"])
+        if len(names):
+            rows[m] = torch.from_numpy(np.stack([r["out"][names.index(f)] for f in faces]))
+    res: dict = {m: {} for m in rows}
+    if cfg["dlib"]:
+        from .dlib_id import DlibIdentity, id_scores, view_descriptors
+
+        finder = DlibIdentity()
+        rend = Renderer(REPO / "scenes" / "encoder.xml", model.faces, res=160, spp=4, sppc=1,
+                        groups=model.vertex_groups)
+        tdesc = view_descriptors(finder, rend, targets)[0]
+        for m, v in rows.items():
+            s = id_scores(finder, rend, v, targets, target_desc=tdesc)
+            res[m].update({k: s[k] for k in ("ID[dlib]_dist", "ID[dlib]_retrieval", "ID[dlib]_found")})
+    if cfg["encoder_scores"]:
+        from ..encoders import get_encoder
+        from .scores import sp_ip
+
+        rend = Renderer(REPO / "scenes" / "eval.xml", model.faces, res=cfg["res"], spp=4, sppc=1,
+                        groups=model.vertex_groups)
+        mt = _exemplar(cfg["style"]).mt
+        for spec in [cfg["encoder"]] + ([cfg["clip"]] if cfg.get("clip") else []):
+            enc = get_encoder(spec)
+            for m, v in rows.items():
+                s = sp_ip(enc, rend, v, mt, targets)
+                res[m].update({k: s[k] for k in s if k.startswith(("SP[", "IP["))})
+    _write_json(out / f"identity/{cfg['style']}.json", res)
+
+
+# -- the task graph ------------------------------------------------------------------------------
+def build_tasks(cfg: Table1Config, out: Path):
+    """The list of :class:`mi_lego.batch.Task` for ``cfg`` (outputs relative to ``out``)."""
+    from ..batch import Task
+
+    cfg.validate()
+    base = {"n_identities": cfg.n_identities, "seed": cfg.seed, "expressive": cfg.expressive}
+    faces = [f["name"] for f in _faces(base)]
+    ft_dir = Path(cfg.finetune_dir) if cfg.finetune_dir else out / "finetunes"
+    fn = "mi_lego.eval.table1:"
+    tasks = []
+    for face in faces:
+        tasks.append(Task(f"target.{face}", fn + "task_target", {**base, "face": face, "forms": cfg.forms},
+                          (f"targets/{face}.npz",)))
+        for form in cfg.forms:
+            tasks.append(Task(f"encode.{face}.{form}", fn + "task_encode", {"face": face, "form": form},
+                              (f"encoded/{face}.{form}.npz",), (f"target.{face}",)))
+    for style in cfg.styles:
+        for face in faces:
+            tasks.append(Task(f"gt.{style}.{face}", fn + "task_gt", {"style": style, "face": face},
+                              (f"gt/{style}.{face}.npz",), (f"target.{face}",)))
+        for method in cfg.methods:
+            mcfg = {"style": style, "method": method, "faces": faces, "forms": cfg.forms}
+            deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
+            deps += [f"encode.{f}.{form}" for f in faces for form in cfg.forms]
+            if method.startswith("lego"):
+                variant = method.partition("_")[2] or "none"
+                run = style_run(style, variant, ft_dir, cfg.lego_dir)
+                if cfg.cached_only and not (run / "D_T.pt").is_file():
+                    continue
+                mcfg["run"] = str(run)
+                if run.parent == ft_dir:  # not shipped: fine-tuned once, cached in ft_dir
+                    tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",
+                                      {"style": style, "variant": variant, "run": str(run),
+                                       "finetune": finetune_config(style, variant)},
+                                      (f"finetunes/{style}_{variant}.json",)))
+                    deps.append(f"finetune.{style}.{variant}")
+                tasks.append(Task(f"expr.{style}.{method}", fn + "task_expression",
+                                  {**base, "style": style, "method": method, "run": str(run),
+                                   "expression_identities": cfg.expression_identities},
+                                  (f"expr/{style}.{method}.json",),
+                                  tuple(d for d in deps if d.startswith("finetune."))))
+            tasks.append(Task(f"method.{style}.{method}", fn + "task_method", mcfg,
+                              (f"rows/{style}.{method}.json", f"rows/{style}.{method}.npz"), tuple(deps)))
+        if (cfg.dlib or cfg.encoder_scores) and "original" in cfg.forms:
+            deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
+            have = [m for m in cfg.methods if any(t.key == f"method.{style}.{m}" for t in tasks)]
+            deps += [f"method.{style}.{m}" for m in have]
+            tasks.append(Task(f"identity.{style}", fn + "task_identity",
+                              {"style": style, "faces": faces, "methods": have, "dlib": cfg.dlib,
+                               "encoder_scores": cfg.encoder_scores, "encoder": cfg.encoder, "clip": cfg.clip,
+                               "res": cfg.res},
+                              (f"identity/{style}.json",), tuple(deps)))
+    return tasks
+
+
+# -- assembly --------------------------------------------------------------------------------------
+def _mean(xs) -> float:
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+def assemble(cfg: Table1Config, out: Path) -> dict:
+    """Read the task files under ``out`` into one dict (the content of ``table1.json``).
+
+    ``cells[style][method][group]``: mean of every judge over the faces of the forms in
+    ``FORM_GROUPS[group]`` (plus ``all``); ``per_form`` likewise per form; ``expression``,
+    ``identity``; ``summary[method]``: averages over styles; ``rank_correlation``: Spearman
+    between each encoder / identity score and the GT error across (style, method) rows.
+    Missing task files (a failed task) leave their cells out.
+    """
+    from .judges import spearman
+
+    groups = {g: [f for f in fs if f in cfg.forms] for g, fs in FORM_GROUPS.items()}
+    groups = {g: fs for g, fs in groups.items() if fs}
+    groups["all"] = list(cfg.forms)
+    cells: dict = {}
+    per_form: dict = {}
+    sign: dict = {}
+    for style in cfg.styles:
+        for m in cfg.methods:
+            p = out / f"rows/{style}.{m}.json"
+            if not p.is_file():
+                continue
+            rows = [r for r in json.loads(p.read_text())["rows"] if r.get("applies")]
+            keys = [k for k in rows[0] if k not in ("face", "form", "applies")] if rows else []
+            cell = {}
+            for g, fs in groups.items():
+                sel = [r for r in rows if r["form"] in fs]
+                if sel:
+                    cell[g] = {k: _mean(r[k] for r in sel) for k in keys} | {"n": len(sel)}
+            cells.setdefault(style, {})[m] = cell
+            per_form.setdefault(style, {})[m] = {
+                f: {k: _mean(r[k] for r in rows if r["form"] == f) for k in keys} for f in cfg.forms
+                if any(r["form"] == f for r in rows)}
+            sign.setdefault(style, {})[m] = {"min_style_fraction": min((r["style_fraction"] for r in rows),
+                                                                       default=float("nan")),
+                                             "n_negative": sum(r["style_fraction"] < 0 for r in rows)}
+    expression, identity = {}, {}
+    for style in cfg.styles:
+        for m in cfg.methods:
+            p = out / f"expr/{style}.{m}.json"
+            if p.is_file():
+                expression.setdefault(style, {})[m] = _expression_summary(json.loads(p.read_text()))
+        p = out / f"identity/{style}.json"
+        if p.is_file():
+            identity[style] = json.loads(p.read_text())
+    summary = {}
+    for m in cfg.methods:
+        have = [s for s in cfg.styles if m in cells.get(s, {}) and "all" in cells[s][m]]
+        if not have:
+            continue
+        summary[m] = {g: {k: _mean(cells[s][m][g][k] for s in have if g in cells[s][m])
+                          for k in ("style_fraction", "face_mean", "face_p95", "moved_mean", "normal_deg")}
+                      for g in groups}
+        summary[m]["styles"] = have
+    corr = {}
+    pairs = [(s, m) for s in identity for m in identity[s] if m != "gt" and m in cells.get(s, {})]
+    score_keys = sorted({k for s, m in pairs for k in identity[s][m]})
+    for k in score_keys:
+        xs = [identity[s][m].get(k, float("nan")) for s, m in pairs]
+        for judge in ("face_mean", "style_fraction"):
+            ys = [cells[s][m]["original"][judge] if "original" in cells[s][m] else float("nan") for s, m in pairs]
+            corr[f"{k} vs {judge}"] = spearman(xs, ys)
+    errors = sorted({f"{r['face']}.{r['form']}: {r['error']}" for s in cfg.styles for m in cfg.methods
+                     if (out / f"rows/{s}.{m}.json").is_file()
+                     for r in json.loads((out / f"rows/{s}.{m}.json").read_text())["rows"] if "error" in r})
+    return {"config": asdict(cfg), "groups": groups, "cells": cells, "per_form": per_form, "sign": sign,
+            "target_errors": errors,
+            "expression": expression, "identity": identity, "summary": summary, "rank_correlation": corr}
+
+
+#: Mouth and eye blend shapes, whose displacement ratio the method issue bounds.
+def _mouth_eye(name: str) -> bool:
+    return name.startswith(("mouth", "jaw", "eye")) and not name.startswith("eyeLook")
+
+
+def _expression_summary(e: dict) -> dict:
+    r = np.asarray(e["ratio"])
+    sel = np.asarray([_mouth_eye(n) for n in e["names"]])
+    return {"ratio_min": float(r[sel].min()), "ratio_max": float(r[sel].max()), "ratio_mean": float(r[sel].mean()),
+            "ratio_all_mean": float(r.mean()), "worst": e["names"][int(np.argmax(np.abs(np.log(r) * sel)))],
+            "lip_gap": e["lip_gap"], "lip_gap_ds": e["lip_gap_ds"],
+            "lip_gap_ratio_0.6": e["lip_gap"][1] / e["lip_gap_ds"][1]}
+
+
+# -- the whole job -------------------------------------------------------------------------------
+FIGURE_METHODS = ("lego", "dt", "offset_encoded", "span")
+
+
+def _uncached(cfg: Table1Config, ft_dir: Path) -> list[str]:
+    """``style/method`` cells of LeGO variants whose D_T is neither shipped nor cached."""
+    return [f"{s}/{m}" for m in cfg.methods if m.startswith("lego") for s in cfg.styles
+            if not (style_run(s, m.partition("_")[2] or "none", ft_dir, cfg.lego_dir) / "D_T.pt").is_file()]
+
+
+def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = None, *, scheduler: str | None = None,
+               workers: int | None = None, progress: bool = True, cached_only: bool = False,
+               figures: bool = True, command: str = "") -> dict:
+    """Compute Table 1 into ``out`` (task files, resumable) and write ``table1.json`` / ``.md``
+    (+ ``table1_grid.png``, ``table1_errors.png`` when ``figures``) into ``results`` (default ``out``).
+
+    ``scheduler`` / ``workers``: see :func:`mi_lego.batch.run_tasks` (``None``: a local cluster
+    sized to the machine). ``cached_only``: leave out the (style, LeGO variant) cells whose
+    fine-tune is not cached yet instead of fine-tuning them. Returns the assembled dict (failed tasks listed under
+    ``failed``; their cells are missing, the rest is reported).
+    """
+    import time
+
+    from ..batch import run_tasks
+    from ..face import FaceModel  # noqa: F401  (fail early on missing data)
+    from ..io import machine_info, package_versions
+    from .benchmark import span_residual
+    from .report import plot_errors, table1_markdown
+
+    out = Path(out)
+    results = Path(results) if results is not None else out
+    results.mkdir(parents=True, exist_ok=True)
+    cfg.validate()
+    ft_dir = Path(cfg.finetune_dir) if cfg.finetune_dir else out / "finetunes"
+    cfg.cached_only = cfg.cached_only or cached_only
+    dropped = _uncached(cfg, ft_dir) if cfg.cached_only else []
+    t0 = time.time()
+    man = run_tasks(build_tasks(cfg, out), out, scheduler=scheduler, n_workers=workers, progress=progress)
+    res = assemble(cfg, out)
+    res["residuals"] = {s: span_residual(_exemplar(s).mt, _model(), _exemplar(s).expression) for s in cfg.styles}
+    res["failed"] = {k: r.error for k, r in man.failed.items()}
+    res["left_out"] = dropped
+    res["provenance"] = {"command": command, "seed": cfg.seed, "wall_s": time.time() - t0,
+                         "task_seconds": sum(r.wall_s or 0 for r in man.tasks.values() if r.status == "done"),
+                         "versions": package_versions(), "machine": machine_info(),
+                         "scheduler": man.scheduler, "finished": man.finished}
+    prov = [f"Generated by `{command or 'mi_lego.eval.table1.run_table1'}` ({man.finished}); held-out identities: "
+            f"seed {cfg.seed}, {cfg.n_identities} identities x ({'neutral + one expression' if cfg.expressive else 'neutral'})"
+            f" x forms {', '.join(cfg.forms)}; config in `table1.json` (`config`), versions and machine in "
+            f"`provenance`.",
+            f"Wall time {res['provenance']['wall_s'] / 60:.1f} min on {man.scheduler}; task time this run "
+            f"{res['provenance']['task_seconds'] / 60:.1f} min (cached tasks not counted)."]
+    if dropped:
+        prov.append(f"Left out (fine-tune not cached when this ran): {', '.join(dropped)}.")
+    if res["target_errors"]:
+        prov.append("Targets left out: " + "; ".join(res["target_errors"]))
+    if res["failed"]:
+        prov.append("Failed tasks (their cells are missing): " + "; ".join(f"`{k}`: {e}" for k, e in res["failed"].items()))
+    atomic_write_text(results / "table1.json", json.dumps(res, indent=1, default=float))
+    atomic_write_text(results / "table1.md", table1_markdown(res, prov) + "\n")
+    if figures and res["cells"]:
+        plot_errors(res, results / "table1_errors.png")
+        _grid(cfg, out, results / "table1_grid.png")
+    return res
+
+
+def _grid(cfg: Table1Config, out: Path, path: Path) -> None:
+    """``table1_grid.png``: for each style, two targets (the first neutral and the first expressive
+    face), columns target / GT / the figure methods, front and three-quarter views."""
+    from .report import METHOD_TITLES, grid_figure
+
+    faces = [f["name"] for f in _faces({"n_identities": cfg.n_identities, "seed": cfg.seed,
+                                        "expressive": cfg.expressive})]
+    picks = [faces[0]] + ([f for f in faces if f.endswith("_expr")][:1] or faces[1:2])
+    methods = [m for m in FIGURE_METHODS if m in cfg.methods]
+    rows = []
+    for style in cfg.styles:
+        outs = {m: _load(out / f"rows/{style}.{m}.npz") for m in methods if (out / f"rows/{style}.{m}.npz").is_file()}
+        for face in picks:
+            cols = [("target", _load(out / f"targets/{face}.npz")["verts"]),
+                    ("GT", _load(out / f"gt/{style}.{face}.npz")["gt"])]
+            for m, r in outs.items():
+                names = list(r["faces"])
+                if face in names:
+                    cols.append((METHOD_TITLES.get(m, m), r["out"][names.index(face)]))
+            rows.append((f"{style}\n{face}", cols))
+    width = max(len(c) for _, c in rows)
+    rows = [r for r in rows if len(r[1]) == width]
+    if rows:
+        grid_figure(rows, _model().faces.numpy(), path)
