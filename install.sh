@@ -17,5 +17,5 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 echo "[install] installing mi-lego and its dependencies into .venv"
-.venv/bin/pip install -q --disable-pip-version-check -e '.[test]' 2>&1 | grep -v '^WARNING: Location' || true
+.venv/bin/pip install -q --disable-pip-version-check -c constraints.txt -e '.[test,clip,dlib]' 2>&1 | grep -v '^WARNING: Location' || true
 .venv/bin/python -c "import mi_lego, torch, mitsuba, drjit; print('[install] ok: mi-lego', mi_lego.__version__, '| torch', torch.__version__, '| mitsuba', mitsuba.__version__)"

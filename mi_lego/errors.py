@@ -12,6 +12,7 @@ Every file a user can hand in that ``torch.load`` reads goes through :func:`load
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import pickle
 import re
@@ -29,6 +30,23 @@ class MiLegoError(Exception):
 
 class CheckpointError(MiLegoError, ValueError):
     """A file that is not a readable mi-lego checkpoint."""
+
+
+#: Optional parts of mi-lego: extra name -> the pip packages it installs.
+EXTRAS = {"clip": "open_clip_torch", "dlib": "dlib-bin face_recognition_models"}
+
+
+class MissingExtraError(MiLegoError, ImportError):
+    """An optional dependency is not installed; the message names the extra that installs it."""
+
+
+def import_extra(module: str, extra: str) -> Any:
+    """``import module``, or a :class:`MissingExtraError` naming ``mi-lego[extra]``."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingExtraError(f"{module} is not installed: it comes with the optional extra [{extra}]; "
+                                f"pip install 'mi-lego[{extra}]' (or: pip install {EXTRAS[extra]})") from None
 
 
 def load_error_reason(e: BaseException) -> str:

@@ -130,17 +130,23 @@ def default_encode_method() -> str:
     return "mage" if DEFAULT_CHECKPOINT.is_file() else "fit"
 
 
+#: Fewest vertices of a target mesh (the encoders' operators need 4).
+MIN_TARGET_VERTS = 4
+
+
 def _target_arrays(target) -> tuple[np.ndarray, np.ndarray | None]:
-    from .mesh import Mesh
+    from .mesh import Mesh, MeshError
 
     if isinstance(target, (str, os.PathLike)):
         target = load_mesh(target, allow_degenerate=True)
     if isinstance(target, Mesh):
-        v, f = target.verts, target.faces
+        (v, f), name = (target.verts, target.faces), target.path
     else:
-        v, f = target
+        (v, f), name = target, "target"
     v = v.detach().cpu().numpy() if torch.is_tensor(v) else np.asarray(v)
     f = None if f is None else (f.detach().cpu().numpy() if torch.is_tensor(f) else np.asarray(f))
+    if v.ndim != 2 or v.shape[-1] != 3 or len(v) < MIN_TARGET_VERTS:
+        raise MeshError(f"{name}: vertices of shape {v.shape}; a target face needs (V >= {MIN_TARGET_VERTS}, 3)")
     return v, f
 
 

@@ -1,7 +1,8 @@
 """Test helpers for rendering code: a Mitsuba-style Z-test assertion and pytest fixtures.
 
-    from mi_lego.testing import assert_render_matches
-    assert_render_matches(image, "tests/render/refs/sphere.exr", spp=16)
+    from mi_lego.testing import assert_render_matches, assert_matches_reference
+    assert_render_matches(image, "tests/render/refs/sphere.exr", spp=16)     # one image
+    assert_matches_reference("refs/face", verts, faces, "scenes/lego_hierarchical.xml")  # every view
 
 In a ``conftest.py``: ``from mi_lego.testing import drjit_reset, render_matches  # noqa: F401``
 (or ``pytest_plugins = ["mi_lego.testing"]``) to get the fixtures.
@@ -99,6 +100,46 @@ def assert_render_matches(image, reference, variance=None, *, spp: int, signific
         f"{name}: {pixel_rate:.4%} of pixels pass the Z-test at significance {significance} "
         f"(Sidak alpha {zt['alpha']:.2e}; need {pixel_success_rate:.2%}); rmse {metrics['rmse']:.4g}, "
         f"min p {zt['min_p']:.3g}. Wrote " + ", ".join(f"{k}: {v}" for k, v in paths.items()))
+
+
+def assert_matches_reference(ref_dir, verts, faces, rig, *, spp: int = 512, seed: int = 1, groups=None,
+                             significance: float | None = None, variance_floor: float | None = None,
+                             name: str = "render", out_dir: str | os.PathLike | None = None) -> dict:
+    """Render ``verts`` (V, 3) / (1, V, 3) with ``faces`` through ``rig`` and assert that every view
+    matches the reference folder ``ref_dir`` (``mi-lego render --reference``; same rig, res taken
+    from the reference) by :func:`mi_lego.render.regression.regression_test`.
+
+    On failure the test render (``<view>.exr``) and error maps (``<view>_error.exr``: abs error,
+    failed-pixel mask) stay in ``<out_dir or failure_dir()>/<name>/`` and the AssertionError names
+    them and the failing views. Returns the regression result.
+    """
+    import shutil
+
+    import torch
+
+    from .render import Renderer, read_exr, write_exr
+    from .render.regression import SIGNIFICANCE as SIG, VARIANCE_FLOOR as FLOOR, regression_test, summary, view_files
+
+    refs = view_files(ref_dir)
+    if not refs:
+        raise AssertionError(f"{ref_dir}: no reference EXRs")
+    res = read_exr(next(iter(refs.values())))[0]["RGB"].shape[0]
+    folder = (Path(out_dir) if out_dir is not None else failure_dir()) / re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+    v = torch.from_numpy(_np(verts).reshape(1, -1, 3))
+    r = Renderer(rig, faces, res=res, spp=spp, groups=groups)
+    with torch.no_grad():
+        img = r(v, seed=seed)[0].numpy()
+    for view, im in zip(r.view_ids, img):
+        write_exr(folder / f"{view}.exr", {"RGB": im}, {"spp": spp, "seed": seed})
+    result = regression_test(ref_dir, folder, SIG if significance is None else significance,
+                             FLOOR if variance_floor is None else variance_floor)
+    if result["passed"]:
+        shutil.rmtree(folder, ignore_errors=True)
+        return result
+    for view, x in result["views"].items():
+        write_exr(folder / f"{view}_error.exr", {"RGB": np.abs(x["diff"]), "z_failed": x["failed"].astype(np.float32)})
+    raise AssertionError(f"{name}: renders differ from {ref_dir}:\n{summary(result)}\n"
+                         f"test renders and error maps: {folder}/<view>.exr, <view>_error.exr")
 
 
 def reset_drjit() -> None:

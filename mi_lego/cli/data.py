@@ -9,6 +9,8 @@ def register(sub) -> None:
 
     q = dsub.add_parser("info", help="print the face model's facts (counts per region, data path, licence)")
     q.add_argument("--data", help="data folder (default: MI_LEGO_DATA, config, cache)")
+    q.add_argument("--verify", action="store_true",
+                   help="check every file against the folder's SHA256SUMS.txt first (exit 2 on a mismatch)")
     q.set_defaults(func=info)
 
     q = dsub.add_parser("convert", help="convert an upstream FaceXModel/ folder into the compact npz form")
@@ -30,6 +32,8 @@ def info(args) -> int:
 
     folder = data_dir(args.data)
     print(f"data folder: {folder}")
+    if args.verify:
+        _verify(folder)
     for region in REGIONS:
         m = FaceModel(region, folder)
         print(f"  region {region:7s}: {m.n_verts:6d} vertices, {m.faces.shape[0]:6d} triangles "
@@ -42,6 +46,19 @@ def info(args) -> int:
     head = lic.read_text().strip().splitlines()[0] if lic.is_file() else "LICENSE file missing"
     print(f"licence: ICT-FaceKit, {head} (see {lic})")
     return 0
+
+
+def _verify(folder) -> None:
+    from ..face.data import REFETCH, SUMS_FILE, DataNotFoundError, verify
+
+    status = verify(folder)
+    if not status:
+        raise DataNotFoundError(f"{folder / SUMS_FILE}: missing or empty, nothing to verify")
+    bad = {k: v for k, v in status.items() if v != "ok"}
+    print(f"{SUMS_FILE}: {len(status) - len(bad)} of {len(status)} files ok")
+    if bad:
+        raise DataNotFoundError(", ".join(f"{folder / k} {v}" for k, v in bad.items())
+                                + f" ({SUMS_FILE}); {REFETCH}")
 
 
 def convert(args) -> int:

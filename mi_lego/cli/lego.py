@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from . import CLIError
 
@@ -46,6 +47,7 @@ def register(sub) -> None:
     p.add_argument("--style", help="shipped style name or exemplar folder")
     p.add_argument("--out", required=True, help="run folder (runs/<name>)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true", help="start over in an OUT that holds a run (removes its files)")
     p.add_argument("--iterations", type=int)
     p.add_argument("--res", type=int)
     p.add_argument("--encoder")
@@ -166,11 +168,48 @@ def _overrides(args) -> dict:
     return {k: v for k, v in ov.items() if v is not None}
 
 
+#: What a finetune run writes into its folder.
+RUN_FILES = ("checkpoint.pt", "D_T.pt", "log.jsonl", "metrics.json", "losses.png", "config.resolved.toml", "sheet_*.png")
+
+
+def _prepare_run(out: Path, args) -> None:
+    """Refuse to mix a new run into an old one: --resume needs a checkpoint, a fresh start an
+    empty folder (or --overwrite, which removes the old run's files)."""
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out}: is a file; give a run folder")
+    old = sorted({p for pat in RUN_FILES for p in out.glob(pat)})
+    if args.resume:
+        if not (out / "checkpoint.pt").is_file():
+            raise CLIError(f"--resume: {out / 'checkpoint.pt'} not found; run without --resume to start a new run")
+        return
+    if old and not args.overwrite:
+        raise CLIError(f"--out {out} holds a finetune run ({len(old)} files); --resume continues it, "
+                       "--overwrite starts over")
+    for p in old:
+        p.unlink()
+
+
+def _finished(out: Path, iterations: int, args) -> bool:
+    """``--resume`` of a run that already reached ``iterations``: keep its results and metrics."""
+    try:
+        done = json.loads((out / "metrics.json").read_text()).get("iterations") if args.resume else None
+    except (OSError, ValueError):
+        return False
+    if done == iterations and (out / "D_T.pt").is_file():
+        print(f"finetune: {out} already finished {iterations} iterations (D_T.pt, metrics.json kept)")
+        return True
+    return False
+
+
 def finetune(args) -> int:
     from ..config import load_config
     from ..train.finetune import FinetuneConfig, finetune as run
 
     cfg = load_config(FinetuneConfig, args.config, _overrides(args))
+    out = Path(args.out)
+    if _finished(out, cfg.iterations, args):
+        return 0
+    _prepare_run(out, args)
     m = run(cfg, args.out, resume=args.resume)
     print(f"finetune {m['style']}: {m['iterations']} iterations, {m['wall_s']:.0f} s "
           f"({m['s_per_iteration'] or 0:.2f} s/it) -> {args.out}/D_T.pt")

@@ -7,8 +7,8 @@ from . import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("remesh", help="Loop-subdivide, simplify, isotropically remesh, mask-crop or point-sample a mesh")
-    p.add_argument("input")
-    p.add_argument("output")
+    p.add_argument("input", help="input mesh (.obj, .ply, .off, .stl)")
+    p.add_argument("output", help="output mesh (.obj, .ply, .off, .stl); not the input")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--loop", type=int, metavar="N", help="Loop subdivision levels (1 or 2)")
     g.add_argument("--simplify", type=float, metavar="RATIO", help="quadric simplification to this vertex ratio")
@@ -24,6 +24,10 @@ def remesh(args) -> int:
     from ..mesh import (MeshError, isotropic_remesh, load_mesh, loop_subdivide, mask_crop, sample_points, save_mesh,
                         simplify)
 
+    from pathlib import Path
+
+    if Path(args.output).resolve() == Path(args.input).resolve():
+        raise CLIError(f"{args.output}: is the input; remesh would overwrite it (give another output file)")
     m = load_mesh(args.input)
     if m.is_point_cloud:
         raise MeshError(f"{args.input}: is a point cloud; remeshing needs faces")

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 from . import CLIError
 
+#: mi_lego.render.regression's defaults (not imported here: it imports torch; a test checks they agree)
+PASSES, SIGNIFICANCE, VARIANCE_FLOOR = 32, 0.01, 2e-3
 ICT_COUNTS = {6706: "narrow", 11248: "head", 26719: "full"}
 
 
@@ -16,8 +19,15 @@ def register(sub) -> None:
     p.add_argument("--rig", default="scenes/lego_hierarchical.xml", help="rig scene (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--res", type=int, default=224, help="image width = height (default 224)")
-    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
-    p.add_argument("--seed", type=int, default=0, help="sampler seed; same seed, bit-identical EXRs")
+    p.add_argument("--spp", type=int, default=None,
+                   help="samples per pixel (default 64; 4096 in all with --reference)")
+    p.add_argument("--seed", type=int, default=0, help="sampler seed; same seed, bit-identical EXRs (default 0)")
+    p.add_argument("--reference", action="store_true",
+                   help="write a regression reference: the mean of --passes independent renders of "
+                        "spp/passes samples and its per-pixel variance (variance.R/G/B); see `mi-lego compare`")
+    p.add_argument("--passes", type=int, default=PASSES, help="independent passes of --reference (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a render already in --out (its EXRs of other views are removed)")
     p.add_argument("--jitter-seed", type=int, default=None,
                    help="draw the rig's training jitter with this seed (default: none)")
     p.add_argument("--integrator", default=None, help="integrator plugin (default: the rig's)")
@@ -26,12 +36,26 @@ def register(sub) -> None:
                         "bbox = normalise by bounding box, auto = guess (default)")
     p.set_defaults(func=render_cmd)
 
-    c = sub.add_parser("compare", help="compare EXR images (file vs file or folder vs folder)")
-    c.add_argument("a", help="test image(s): .exr file or folder")
-    c.add_argument("b", help="reference image(s): .exr file or folder (variance.* channels enable the Z-test)")
+    c = sub.add_parser(
+        "compare", help="regression test of renders: Z-test of a test render against a reference",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Compare TEST (folder of <view>.exr, or one .exr) with REFERENCE (written by "
+                    "`mi-lego render --reference`): per-pixel t-test of the difference against the "
+                    "reference's variance (plus the test's own variance when it has one), one "
+                    "Sidak-corrected level over all pixels and views; missing or extra views fail.",
+        epilog="exit status:\n  0  the test matches the reference\n  1  it differs (some pixel fails the "
+               "test, or views are missing / extra)\n  2  bad input (unreadable EXR, no variance in the "
+               "reference, other image size, ...)")
+    c.add_argument("reference", help="reference image(s): .exr file or folder with variance.R/G/B channels")
+    c.add_argument("test", help="test image(s): .exr file or folder")
     c.add_argument("--out", default=None, help="folder for error maps and metrics.json (default: none)")
-    c.add_argument("--spp", type=int, default=None, help="spp of A for the Z-test (default: A's header)")
-    c.add_argument("--variance-floor", type=float, default=1e-4, help="Z-test variance floor (default 1e-4)")
+    c.add_argument("--spp", type=int, default=None, help="spp of the test renders (default: their header)")
+    c.add_argument("--significance", type=float, default=SIGNIFICANCE,
+                   help="false-alarm probability of the whole comparison (default %(default)s)")
+    c.add_argument("--variance-floor", type=float, default=VARIANCE_FLOOR,
+                   help="lower bound of the per-sample variance (default %(default)s)")
+    c.add_argument("--metrics-only", action="store_true",
+                   help="print image metrics only (no Z-test; exit 0 unless the input is bad)")
     c.set_defaults(func=compare_cmd)
 
 
@@ -64,37 +88,57 @@ def _groups(region):
         return None
 
 
+def _prepare_out(out: Path, overwrite: bool) -> list[Path]:
+    """Refuse an --out that is a file, or that holds a render (unless ``overwrite``): its old files."""
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out}: is a file; give a folder")
+    old = sorted(out.glob("*.exr")) + ([out / "contact_sheet.png"] if (out / "contact_sheet.png").is_file() else [])
+    if old and not overwrite:
+        raise CLIError(f"--out {out} already holds a render ({len(old)} files); pass --overwrite to replace it")
+    return old
+
+
 def render_cmd(args) -> int:
     import drjit as dr
     import mitsuba as mi
-    import numpy as np
     import torch
 
     from ..mesh import load_mesh
     from ..render import RenderError, Renderer, write_exr
     from ..render.compare import to_display
+    from ..render.regression import render_reference
 
     rig = Path(args.rig)
     if not rig.is_file() and not rig.is_absolute():  # default / relative: also look next to the package
         alt = Path(__file__).resolve().parents[2] / rig
         rig = alt if alt.is_file() else rig
     args.rig = str(rig)
+    out = Path(args.out)
+    old = _prepare_out(out, args.overwrite)
+    spp = args.spp or (4096 if args.reference else 64)
+    if args.reference and (args.passes < 2 or spp < args.passes):
+        raise CLIError(f"--reference needs --passes >= 2 and --spp >= --passes, got {args.passes} and {spp}")
     mesh = load_mesh(args.mesh)
     if mesh.faces is None:
         raise CLIError(f"{args.mesh}: a point cloud cannot be rendered (no faces)")
     verts, frame, region = _to_frame(mesh.verts, args.frame)
     groups = _groups(region) if len(verts) in ICT_COUNTS else None
+    passes = args.passes if args.reference else 1
     try:
-        r = Renderer(args.rig, mesh.faces, res=args.res, spp=args.spp, integrator=args.integrator,
+        r = Renderer(args.rig, mesh.faces, res=args.res, spp=spp // passes, integrator=args.integrator,
                      groups=groups, threads=None)
         v = torch.from_numpy(verts)[None]
-        with torch.no_grad():
-            img = r(v, seed=args.seed, jitter_seed=args.jitter_seed)[0].numpy()
-        aov = r.render_aovs(v, seed=args.seed, jitter_seed=args.jitter_seed, spp=args.spp)[0].numpy()
+        var = None
+        if args.reference:
+            img, var = render_reference(r, v, passes, args.seed, args.jitter_seed)
+            spp = r.spp * passes
+        else:
+            with torch.no_grad():
+                img = r(v, seed=args.seed, jitter_seed=args.jitter_seed)[0].numpy()
+        aov = r.render_aovs(v, seed=args.seed, jitter_seed=args.jitter_seed, spp=min(spp, 64))[0].numpy()
         plan = r.plan(v, args.seed, args.jitter_seed)[0]
     except RenderError as e:
         raise CLIError(str(e)) from None
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, view in enumerate(r.view_ids):
         o, t, u = plan.cams[i]
@@ -102,18 +146,25 @@ def render_cmd(args) -> int:
             "rig": Path(args.rig).name, "view": view, "mesh": Path(args.mesh).name, "frame": frame,
             "camera.origin": " ".join(f"{x:.9g}" for x in o), "camera.target": " ".join(f"{x:.9g}" for x in t),
             "camera.up": " ".join(f"{x:.9g}" for x in u), "camera.fov_deg": f"{r.rig.views[i].fov:.9g}",
-            "spp": args.spp, "seed": args.seed, "sampler_seed": plan.seeds[i],
+            "spp": spp, "seed": args.seed, "sampler_seed": plan.seeds[i],
             "jitter_seed": "none" if args.jitter_seed is None else args.jitter_seed,
             "integrator": r.integrator_name, "variant": r.variant, "res": args.res,
             "mitsuba": mi.__version__, "drjit": dr.__version__,
         }
         a = aov[i]
-        write_exr(out / f"{view}.exr", {"RGB": img[i], "mask": a[..., 0], "depth": a[..., 1],
-                                        "normal.X": a[..., 2], "normal.Y": a[..., 3], "normal.Z": a[..., 4]},
-                  header)
+        chans = {"RGB": img[i], "mask": a[..., 0], "depth": a[..., 1],
+                 "normal.X": a[..., 2], "normal.Y": a[..., 3], "normal.Z": a[..., 4]}
+        if var is not None:
+            chans["variance"] = var[i]
+            header.update(variance_of="mean", passes=passes, sampler_seed=f"passes of seed {args.seed}")
+        write_exr(out / f"{view}.exr", chans, header)
     _contact_sheet(out / "contact_sheet.png", [to_display(x) for x in img], r.view_ids)
-    print(f"wrote {len(r.view_ids)} EXRs and contact_sheet.png to {out} ({r.n_views} views, {args.res} px, "
-          f"{args.spp} spp, seed {args.seed}, frame {frame})")
+    for p in old:  # --overwrite: views of another rig must not stay behind
+        if p.suffix == ".exr" and p.stem not in r.view_ids:
+            p.unlink()
+    what = f"reference ({passes} passes, variance of the mean)" if args.reference else "EXRs"
+    print(f"wrote {len(r.view_ids)} {what} and contact_sheet.png to {out} ({r.n_views} views, {args.res} px, "
+          f"{spp} spp, seed {args.seed}, frame {frame})")
     return 0
 
 
@@ -135,60 +186,49 @@ def _contact_sheet(path: Path, images, names, cols: int = 5) -> None:
         Image.fromarray(np.round(np.clip(sheet, 0, 1) * 255).astype(np.uint8)).save(tmp, format="PNG")
 
 
-def _pairs(a: Path, b: Path) -> list[tuple[str, Path, Path]]:
-    if a.is_dir() != b.is_dir():
-        raise CLIError("compare: give two files or two folders")
-    if a.is_file():
-        return [(a.stem, a, b)]
-    if not a.is_dir():
-        raise CLIError(f"compare: {a} does not exist")
-    names = sorted(p.name for p in a.glob("*.exr"))
-    common = [n for n in names if (b / n).is_file()]
-    if not common:
-        raise CLIError(f"compare: no EXR file names in common between {a} and {b}")
-    return [(Path(n).stem, a / n, b / n) for n in common]
-
-
 def compare_cmd(args) -> int:
     import numpy as np
 
     from ..io import atomic_write_text
     from ..render import RenderError, compare_images, read_exr, write_exr
-    from ..render.compare import z_test
+    from ..render.regression import pair_views, regression_test, summary
 
-    results = {}
     out = Path(args.out) if args.out else None
-    for name, pa, pb in _pairs(Path(args.a), Path(args.b)):
-        try:
-            ca, ha = read_exr(pa)
-            cb, _ = read_exr(pb)
+    try:
+        ref, tst = pair_views(args.reference, args.test)
+        if not (set(ref) & set(tst)):
+            raise CLIError(f"compare: no views in common between {args.reference} and {args.test}")
+        reg = None if args.metrics_only else regression_test(args.reference, args.test, args.significance,
+                                                             args.variance_floor, args.spp)
+        results = {}
+        for name in sorted(set(ref) & set(tst)):
+            ca, cb = read_exr(tst[name])[0], read_exr(ref[name])[0]
             if "RGB" not in ca or "RGB" not in cb:
-                raise CLIError(f"compare: {pa if 'RGB' not in ca else pb} has no R, G, B channels")
-            var = cb.get("variance")
-            spp = args.spp or (int(ha["spp"]) if "spp" in ha else None)
+                raise CLIError(f"compare: {tst[name] if 'RGB' not in ca else ref[name]} has no R, G, B channels")
             metrics, maps = compare_images(ca["RGB"], cb["RGB"])
-            if var is not None and spp:
-                zt = z_test(ca["RGB"], cb["RGB"], var, spp, variance_floor=args.variance_floor)
-                metrics.update(z_pixel_pass_rate=float(zt["passed"].mean()), z_alpha=zt["alpha"],
-                               z_min_p=zt["min_p"], z_spp=spp,
-                               z_verdict="pass" if zt["passed"].mean() >= 0.9975 else "fail")
-                maps["z_failed"] = (~zt["passed"]).astype(np.float32)
-        except RenderError as e:
-            raise CLIError(str(e)) from None
-        results[name] = metrics
-        if out is not None:
-            write_exr(out / f"{name}_error.exr", {"RGB": maps["abs_error"], "ciede2000": maps["ciede2000"],
-                                                  **({"z_failed": maps["z_failed"]} if "z_failed" in maps else {})})
-            _heatmap(out / f"{name}_ciede2000.png", maps["ciede2000"])
+            if reg is not None:
+                z = reg["views"][name]
+                metrics.update(z_failed_pixels=z["failed_pixels"], z_min_p=z["min_p"], z_max_t=z["max_t"])
+                maps["z_failed"] = z["failed"].astype(np.float32)
+            results[name] = metrics
+            if out is not None:
+                write_exr(out / f"{name}_error.exr", {"RGB": maps["abs_error"], "ciede2000": maps["ciede2000"],
+                                                      **({"z_failed": maps["z_failed"]} if "z_failed" in maps else {})})
+                _heatmap(out / f"{name}_ciede2000.png", maps["ciede2000"])
+    except RenderError as e:
+        raise CLIError(str(e)) from None
     for name, m in results.items():
-        z = f"  Z-test {m['z_verdict']} ({m['z_pixel_pass_rate']:.2%} px)" if "z_verdict" in m else ""
+        z = f"  Z-test: {m['z_failed_pixels']} px fail" if "z_failed_pixels" in m else ""
         print(f"{name}: RMSE {m['rmse']:.4g}  relMSE {m['relmse']:.4g}  PSNR {m['psnr']:.2f} dB  "
               f"SSIM {m['ssim']:.4f}  dE2000 mean {m['ciede2000_mean']:.3f} max {m['ciede2000_max']:.3f}{z}")
+    if reg is not None:
+        print(summary(reg))
     if out is not None:
-        atomic_write_text(out / "metrics.json", json.dumps(results, indent=1, default=float) + "\n")
+        record = {"views": results, **({k: reg[k] for k in ("passed", "alpha", "n_tests", "significance",
+                                                          "missing", "extra")} if reg else {})}
+        atomic_write_text(out / "metrics.json", json.dumps(record, indent=1, default=float) + "\n")
         print(f"wrote error maps and metrics.json to {out}")
-    failed = [n for n, m in results.items() if m.get("z_verdict") == "fail"]
-    return 1 if failed else 0
+    return 0 if reg is None or reg["passed"] else 1
 
 
 def _heatmap(path: Path, de, vmax: float = 10.0) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..errors import load_error_reason
+from ..errors import import_extra, load_error_reason
 from .base import EncoderError, ImageEncoder
 
 _HOWTO = ("On a machine with internet, run\n"
@@ -34,7 +34,7 @@ _HOWTO = ("On a machine with internet, run\n"
 
 def cached_weights(model: str, tag: str, cache_dir: str | None = None) -> str | None:
     """Path of the weights for ``(model, tag)`` if the local cache holds them, else None. No network."""
-    import open_clip
+    open_clip = import_extra("open_clip", "clip")
 
     cfg = open_clip.get_pretrained_cfg(model, tag)
     if not cfg:
@@ -63,7 +63,7 @@ class ClipEncoder(ImageEncoder):
     def __init__(self, model: str = "ViT-B-32", weights: str | None = None, normalize: bool = True,
                  cache_dir: str | None = None):
         super().__init__()
-        import open_clip
+        open_clip = import_extra("open_clip", "clip")
 
         if model not in open_clip.list_models():
             raise EncoderError(f"open_clip has no model {model!r}; e.g. ViT-B-32, ViT-B-16, RN50")

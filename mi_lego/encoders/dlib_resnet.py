@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import MiLegoError
+from ..errors import MiLegoError, import_extra
 
 #: dlib ``input_rgb_image``: (pixel - mean) / 256, per channel (R, G, B)
 INPUT_MEAN = (122.782, 117.001, 104.298)
@@ -152,7 +152,8 @@ def load_dlib_resnet(path: str | Path | None = None) -> DlibResNet:
     path = Path(path) if path is not None else default_weights()
     if not path.is_file():
         from ..eval.dlib_id import DlibUnavailable
-        raise DlibUnavailable(f"dlib weights not found at {path}; `pip install face_recognition_models`")
+        raise DlibUnavailable(f"dlib weights not found at {path}; pip install 'mi-lego[dlib]' "
+                              "(face_recognition_models)")
     r = _Reader(path.read_bytes())
     net = DlibResNet()
     with torch.no_grad():
@@ -192,7 +193,7 @@ def chip_grid(details, height: int, width: int, size: int = 150) -> torch.Tensor
     images holding each pixel's x and y coordinate, and an affine map is fitted to the pixels
     that fall inside the image (bilinear interpolation of a linear field is exact).
     """
-    import dlib
+    dlib = import_extra("dlib", "dlib")
 
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     cx = np.asarray(dlib.extract_image_chip(np.ascontiguousarray(xx), details), np.float64)
@@ -232,7 +233,7 @@ class DifferentiableDlibID(nn.Module):
 
     def find_grids(self, images: torch.Tensor) -> list[torch.Tensor | None]:
         """One float32 (150, 150, 2) grid per image of ``images`` (N, H, W, 3); None where no face is found."""
-        import dlib
+        dlib = import_extra("dlib", "dlib")
 
         from ..eval.dlib_id import to_uint8_srgb
 

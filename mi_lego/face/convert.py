@@ -39,11 +39,13 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, list[list[int]]]:
     verts: list[list[float]] = []
     polys: list[list[int]] = []
     with open(path, "r") as f:
-        for line in f:
+        for lineno, line in enumerate(f, 1):
             if line.startswith("v "):
                 verts.append([float(x) for x in line.split()[1:4]])
             elif line.startswith("f "):
                 idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
+                if 0 in idx:
+                    raise ValueError(f"line {lineno}: face index 0; OBJ vertex indices start at 1")
                 n = len(verts)
                 polys.append([i - 1 if i > 0 else n + i for i in idx])
     return np.asarray(verts, dtype=np.float64).reshape(-1, 3), polys

@@ -10,6 +10,7 @@ Lookup order for the data folder (first hit wins):
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -32,8 +33,61 @@ MODEL_FILES = {
 }
 
 
+#: The checksum list shipped with the data folder (``sha256sum`` format).
+SUMS_FILE = "SHA256SUMS.txt"
+REFETCH = "re-run `mi-lego data fetch` / `mi-lego data convert`, or copy the data folder again"
+
+
 class DataNotFoundError(MiLegoError, FileNotFoundError):
-    """The ICT-FaceKit data folder is missing or incomplete."""
+    """The ICT-FaceKit data folder is missing, incomplete or damaged."""
+
+
+def read_sums(folder: Path) -> dict[str, str]:
+    """``{file name: sha256 hex}`` of the folder's SHA256SUMS.txt ({} when it has none)."""
+    p = Path(folder) / SUMS_FILE
+    if not p.is_file():
+        return {}
+    out = {}
+    for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        digest, _, name = line.strip().partition("  ")
+        if len(digest) != 64 or not name:
+            raise DataNotFoundError(f"{p}, line {i}: not a sha256sum line ('<64 hex digits>  <file>')")
+        out[name.lstrip("*")] = digest.lower()
+    return out
+
+
+_HASHED: dict[tuple, str] = {}
+
+
+def sha256(path: Path) -> str:
+    """sha256 of a file, computed once per (path, size, mtime) in a process."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _HASHED:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _HASHED[key] = h.hexdigest()
+    return _HASHED[key]
+
+
+def verify(folder: Path, names=None) -> dict[str, str]:
+    """``{file: "ok" | "missing" | "differs"}`` for the files (default: all) listed in SHA256SUMS.txt."""
+    sums = read_sums(folder)
+    out = {}
+    for name in (sums if names is None else [n for n in names if n in sums]):
+        p = Path(folder) / name
+        out[name] = "missing" if not p.is_file() else ("ok" if sha256(p) == sums[name] else "differs")
+    return out
+
+
+def check_file(path: Path) -> None:
+    """Raise :class:`DataNotFoundError` naming ``path`` when SHA256SUMS.txt lists it with another digest."""
+    if verify(path.parent, [path.name]).get(path.name) == "differs":
+        raise DataNotFoundError(f"{path}: does not match its {SUMS_FILE} entry (truncated or modified); {REFETCH}")
 
 
 def cache_dir() -> Path:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..errors import MiLegoError
-from .data import DataNotFoundError, data_dir as _data_dir, find_model_file
+from .data import REFETCH, DataNotFoundError, check_file, data_dir as _data_dir, find_model_file
 
 #: Centre of the neutral head region's bounding box (vertices 0..11247), OBJ units.
 FRAME_CENTER = np.array([0.0, -2.40184975, 1.92802], dtype=np.float64)
@@ -81,6 +81,7 @@ class FaceModel(torch.nn.Module):
         folder = _data_dir(data_dir)
         path, slice_it = find_model_file(region, folder)
         n = REGIONS[region]
+        check_file(path)
         try:
             with np.load(path) as z:
                 if "identity_present" in z.files and not (z["identity_present"].all()
@@ -90,39 +91,57 @@ class FaceModel(torch.nn.Module):
                 identity = z["identity"][:, :n].astype(np.float32)
                 expression = z["expression"][:, :n].astype(np.float32)
                 names = tuple(str(s) for s in z["expression_names"])
-        except (OSError, KeyError, ValueError) as e:
-            if isinstance(e, FaceModelError):
-                raise
-            raise DataNotFoundError(f"{path}: not a readable ICT-FaceKit npz ({e}); re-run "
-                                    "`mi-lego data convert` or `mi-lego data fetch`") from None
+        except FaceModelError:
+            raise
+        except Exception as e:  # noqa: BLE001 - numpy / zipfile raise many types for damaged files
+            raise DataNotFoundError(f"{path}: not a readable ICT-FaceKit npz ({type(e).__name__}: {e}); "
+                                    f"{REFETCH}") from None
         if slice_it:
             faces = faces[(faces < n).all(axis=1)]
-        if neutral.shape[0] != n:
-            raise FaceModelError(f"{path} has {neutral.shape[0]} vertices, region {region!r} needs {n}")
+        V = neutral.shape[0]
+        expect = {"neutral": (neutral, (n, 3)), "faces": (faces, (None, 3)), "identity": (identity, (None, V, 3)),
+                  "expression": (expression, (len(names), V, 3))}
+        for key, (a, shape) in expect.items():
+            if a.ndim != len(shape) or any(w is not None and w != d for w, d in zip(shape, a.shape)):
+                want = "(" + ", ".join("N" if w is None else str(w) for w in shape) + ")"
+                raise FaceModelError(f"{path}: array {key!r} has shape {a.shape}, expected {want} "
+                                     f"(region {region!r}); {REFETCH}")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise FaceModelError(f"{path}: array {key!r} holds NaN or inf values; {REFETCH}")
+        if faces.size and (faces.min() < 0 or faces.max() >= V):
+            raise FaceModelError(f"{path}: face indices outside 0..{V - 1}; {REFETCH}")
         self.region, self.data_path = region, path
         self.expression_names: tuple[str, ...] = names
         self.n_identity, self.n_expression = identity.shape[0], expression.shape[0]
-        V = neutral.shape[0]
         self.register_buffer("neutral", torch.from_numpy(to_frame(neutral.astype(np.float64)).astype(np.float32)))
         self.register_buffer("faces", torch.from_numpy(faces.astype(np.int64)))
         self.register_buffer("identity_basis", torch.from_numpy(identity.reshape(self.n_identity, V * 3) / FRAME_SCALE))
         self.register_buffer("expression_basis",
                              torch.from_numpy(expression.reshape(self.n_expression, V * 3) / FRAME_SCALE))
-        self.register_buffer("landmarks", torch.as_tensor(self._read_landmarks(folder), dtype=torch.int64))
+        self.register_buffer("landmarks", torch.as_tensor(self._read_landmarks(folder, V), dtype=torch.int64))
         self.landmark_groups = self._landmark_groups()
         self.vertex_groups = {k: self._vertex_group(v, GROUP_RADIUS[k]) for k, v in self.landmark_groups.items()
                               if k in GROUP_RADIUS}
 
     # -- construction helpers ------------------------------------------------------
     @staticmethod
-    def _read_landmarks(folder: Path) -> list[int]:
+    def _read_landmarks(folder: Path, n_verts: int) -> list[int]:
         p = folder / "vertex_indices.json"
         if not p.is_file():
             raise DataNotFoundError(f"{p} is missing (it holds the 68 landmark vertices); "
                                     "copy it from ICT-FaceKit's FaceXModel folder")
-        lm = json.loads(p.read_text())["idx_to_landmark_verts"]
+        check_file(p)
+        try:
+            lm = json.loads(p.read_text())["idx_to_landmark_verts"]
+            lm = [int(i) for i in lm]
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
+            what = f"no key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+            raise FaceModelError(f"{p}: not ICT-FaceKit's landmark file ({what}); {REFETCH}") from None
         if len(lm) != 68:
             raise FaceModelError(f"{p}: expected 68 landmark vertices, found {len(lm)}")
+        bad = [i for i in lm if not 0 <= i < n_verts]
+        if bad:
+            raise FaceModelError(f"{p}: landmark vertex indices {bad[:5]} outside 0..{n_verts - 1}; {REFETCH}")
         return lm
 
     def _landmark_groups(self) -> dict[str, list[int]]:

@@ -17,6 +17,10 @@ import numpy as np
 from ..errors import MiLegoError
 from ..io import atomic_path
 
+#: Largest coordinate magnitude accepted (beyond it squared distances overflow float32 work arrays).
+MAX_COORD = 1e9
+#: File types :func:`save_mesh` writes.
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 #: A face whose area is below this fraction of the squared bounding-box diagonal is degenerate.
 ZERO_AREA_REL = 1e-14
 
@@ -50,7 +54,7 @@ class Mesh:
 def validate_mesh(verts, faces, name: str = "<array>", allow_degenerate: bool = False) -> None:
     """Raise :class:`MeshError` if ``verts`` (V, 3) / ``faces`` (F, 3) cannot be used.
 
-    Checks: at least one vertex, shape (V, 3), finite coordinates, integer faces of three
+    Checks: at least one vertex, shape (V, 3), finite coordinates within +-MAX_COORD, integer faces of three
     in-range distinct indices, no zero-area triangles (unless ``allow_degenerate``).
     """
     verts = np.asarray(verts)
@@ -62,6 +66,10 @@ def validate_mesh(verts, faces, name: str = "<array>", allow_degenerate: bool = 
     if bad.any():
         raise MeshError(f"{name}: {int(bad.sum())} vertices have NaN or inf coordinates "
                         f"(first: vertex {int(np.argmax(bad))}); fix or drop them before use")
+    big = np.abs(verts).max(axis=1) > MAX_COORD
+    if big.any():
+        raise MeshError(f"{name}: {int(big.sum())} vertices have coordinates beyond {MAX_COORD:g} in magnitude "
+                        f"(first: vertex {int(np.argmax(big))}); rescale the mesh")
     if faces is None:
         return
     faces = np.asarray(faces)
@@ -152,10 +160,15 @@ def save_mesh(path: str | os.PathLike, verts, faces=None) -> Path:
     OBJ is written by hand (``%.7g``, no reordering, no normals); other formats by trimesh.
     Accepts numpy arrays or torch tensors.
     """
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(f"{path}: cannot write {path.suffix or 'files without a suffix'}; "
+                        f"use one of {', '.join(MESH_SUFFIXES)}")
+    if path.is_dir():
+        raise MeshError(f"{path}: is a folder; give a mesh file name")
     verts = _np(verts).astype(np.float64)
     faces = None if faces is None else _np(faces).astype(np.int64)
     validate_mesh(verts, faces, str(path), allow_degenerate=True)
-    path = Path(path)
     with atomic_path(path) as tmp:
         if path.suffix.lower() == ".obj":
             with open(tmp, "w") as f:

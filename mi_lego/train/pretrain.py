@@ -211,6 +211,8 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
         log.close()
     wall = wall_before + time.perf_counter() - t0
     save(cfg.steps, wall, out / "model.pt", with_resume=False)
+    if loss is None:  # a resume of a finished run: keep its last logged loss
+        loss = next((r["loss"] for r in reversed(read_log(out / "log.jsonl")) if "loss" in r), None)
     summary = {"steps": cfg.steps, "final_loss": loss, "wall_s": wall, "sampling": cfg.sampling,
                "n_query_points": _n_points(cfg, face), "resumed_from_step": start,
                "n_params": sum(p.numel() for p in net.parameters())}
@@ -239,11 +241,24 @@ def _coefficient_sampling(cfg: PretrainConfig) -> dict:
             "strong_fraction": cfg.strong_fraction}
 
 
+def read_log(path: Path) -> list[dict]:
+    """The records of ``log.jsonl``; a torn last line (a run killed while writing it) is dropped."""
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()] if path.is_file() else []
+    out = []
+    for i, ln in enumerate(lines):
+        try:
+            out.append(json.loads(ln))
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:
+                raise ConfigError(f"{path}, line {i + 1}: not JSON; delete the file to resume without it") from None
+    return out
+
+
 def _truncate_log(path: Path, step: int) -> None:
     # A killed run may have logged steps after its last checkpoint; they are redone.
     if path.is_file():
-        keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
-        atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+        keep = [r for r in read_log(path) if r["step"] <= step]
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in keep))
 
 
 def _n_points(cfg: PretrainConfig, face) -> int:

@@ -60,7 +60,8 @@ def test_cli_render_is_deterministic_and_compare_works(tmp_path, narrow_face, ca
     for key in ("camera.origin", "camera.target", "camera.fov_deg", "spp", "seed", "integrator", "mitsuba"):
         assert key in hdr
     assert hdr["spp"] == "4" and hdr["seed"] == "5" and hdr["integrator"] == "direct_projective"
-    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "cmp")]) == 0
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--metrics-only",
+                 "--out", str(tmp_path / "cmp")]) == 0
     assert "PSNR inf" in capsys.readouterr().out
     assert (tmp_path / "cmp" / "metrics.json").is_file() and (tmp_path / "cmp" / "l0_front_ciede2000.png").is_file()
 
@@ -74,10 +75,10 @@ def test_cli_compare_ztest_verdict(tmp_path, sphere):
     img = Renderer(SCENES / "single_front.xml", f, res=32, spp=64)(v, seed=7)[0, 0].numpy()
     write_exr(tmp_path / "img.exr", {"RGB": img}, {"spp": 64})
     ref = Path(__file__).resolve().parent / "refs" / "sphere_l0_front.exr"
-    assert main(["compare", str(tmp_path / "img.exr"), str(ref), "--variance-floor", "5e-4"]) == 0
+    assert main(["compare", str(ref), str(tmp_path / "img.exr")]) == 0
     bad = Renderer(SCENES / "single_front.xml", f, res=32, spp=64)(v * 1.05, seed=7)[0, 0].numpy()
     write_exr(tmp_path / "bad.exr", {"RGB": bad}, {"spp": 64})
-    assert main(["compare", str(tmp_path / "bad.exr"), str(ref)]) == 1
+    assert main(["compare", str(ref), str(tmp_path / "bad.exr")]) == 1
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
