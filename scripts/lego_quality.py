@@ -36,6 +36,11 @@ os.environ.setdefault("MI_LEGO_DATA", "/work/shared/ict_facekit")
 from mi_lego.io import atomic_write_text  # noqa: E402
 
 ABLATIONS = ("no-style", "direct-style", "single-view")
+#: Why this page stays next to results/table1.md (written at the top of every page).
+SUPERSEDED = ("**Not evidence that a style transfers.** SP / IP below use the embedded encoder that also drives "
+              "the fine-tune, so they reward what the fine-tune does to that encoder; their pass verdicts are "
+              "contradicted by the ground-truth judges of `results/table1.md` (`mi-lego evaluate`). This page "
+              "stays as the record of the paper's encoder scores and of the encoder-selection runs.")
 
 
 def ip_rank_share(emb_out: torch.Tensor, emb_tg: torch.Tensor) -> float:
@@ -154,7 +159,7 @@ def main() -> int:
     command = "python scripts/lego_quality.py " + " ".join(
         str(Path(a).relative_to(REPO)) if Path(a).is_absolute() and Path(a).is_relative_to(REPO) else a
         for a in sys.argv[1:])
-    lines = ["# LeGO quality checks", "",
+    lines = ["# LeGO quality checks", "", SUPERSEDED, "",
              f"Encoder `{enc.name}` (weights {enc.fingerprint or '-'}), eval rig {args.res} px / {args.spp} spp, {args.n_targets} held-out identities "
              f"(seed {args.seed}, sigma 0.8), neutral expression. Regenerate: `{command}`.", ""]
     if args.note:

@@ -38,7 +38,8 @@ def test_ground_truth_on_a_held_out_face_moves_the_right_region(model):
     d = np.linalg.norm(gt - v, axis=1)
     m = region_masks(model)
     assert d[m["eyes"]].mean() > 10 * d[m["jaw"]].mean()
-    assert torch.equal(B.benchmark_faces(model, n=1)[0]["identity"], f["identity"])  # seeded
+    again = B.benchmark_faces(model, n=len(B.EXPRESSIONS))[0]
+    assert torch.equal(again["identity"], f["identity"])  # seeded
 
 
 def test_forms(model):
