@@ -180,16 +180,27 @@ def render_tasks(meshes: Sequence[str | os.PathLike], rig: str | os.PathLike = "
     return tasks
 
 
+def _cli_args(argv: list[str], **values):
+    """The ``mi-lego`` command's own parse of ``argv`` (so every flag has its CLI default), with
+    ``values`` set on top: the task calls the same function as the command line."""
+    from ..cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    for k, v in values.items():
+        setattr(args, k, v)
+    return args
+
+
 def render_one(config: dict, out_dir: Path, dep_outputs: dict) -> None:
     """Task function: ``mi-lego render MESH --out OUT/<key> ...`` (see :func:`mi_lego.cli.render.render_cmd`)."""
-    from argparse import Namespace
-
     from ..cli.render import render_cmd
 
     _limit_threads()
-    args = Namespace(mesh=config["mesh"], rig=config["rig"], out=str(Path(out_dir) / config["out"]),
-                     res=config["res"], spp=config["spp"], seed=config["seed"], frame=config["frame"],
-                     jitter_seed=config["jitter_seed"], integrator=config["integrator"])
+    out = str(Path(out_dir) / config["out"])
+    # the task owns its output folder: a rerun (resume) replaces what a killed attempt left
+    args = _cli_args(["render", config["mesh"], "--out", out], rig=config["rig"], res=config["res"],
+                     spp=config["spp"], seed=config["seed"], frame=config["frame"], jitter_seed=config["jitter_seed"],
+                     integrator=config["integrator"], overwrite=True)
     with _quiet():
         render_cmd(args)
 
@@ -236,14 +247,12 @@ def stylize_tasks(meshes: Sequence[str | os.PathLike], style: str | os.PathLike,
 
 def stylize_one(config: dict, out_dir: Path, dep_outputs: dict) -> None:
     """Task function: ``mi-lego stylize TARGET --style S --out OUT/<key>.obj ...`` (:func:`mi_lego.cli.lego.stylize`)."""
-    from argparse import Namespace
-
     from ..cli.lego import stylize
 
     _limit_threads()
-    args = Namespace(target=config["target"], style=config["style"], out=str(Path(out_dir) / config["out"]),
-                     template=config["template"], frame=config["frame"], neutral=config["neutral"],
-                     encode=config["encode"], mage=config["mage"])
+    args = _cli_args(["stylize", config["target"], "--style", config["style"], "--out",
+                      str(Path(out_dir) / config["out"])], template=config["template"], frame=config["frame"],
+                     neutral=config["neutral"], encode=config["encode"], mage=config["mage"])
     with _quiet():
         stylize(args)
 

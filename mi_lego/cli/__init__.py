@@ -14,7 +14,7 @@ import sys
 
 from ..errors import MiLegoError
 
-COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego", "batch")
+COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego", "batch", "export")
 
 
 class CLIError(MiLegoError):

@@ -76,7 +76,8 @@ def register(sub) -> None:
     p.add_argument("--template", default="head")
     p.add_argument("--res", type=int, default=192)
     p.add_argument("--no-render", action="store_true")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="folder (OBJ sequence, frames, GIF) or FILE.glb / .gltf (a rig + the clip)")
+    p.add_argument("--bake", action="store_true", help="with --out *.glb: in-between targets match D_T at every frame")
     _add_encode(p)
     p.set_defaults(func=animate)
 
@@ -255,6 +256,14 @@ def animate(args) -> int:
     from ..stylize import animate as run, load_style, parse_ranges
 
     model = FaceModel("head")
+    if Path(args.out).suffix.lower() in (".glb", ".gltf"):  # a glTF rig with the sweep as its clip
+        from ..export import export_face, format_report
+
+        ranges, style = parse_ranges(args.expressions), load_style(args.style)
+        ident, _ = _identity_of(args.target, model, args)
+        print(format_report(export_face(args.out, style, args.target, args.template, clip=ranges, frames=args.frames,
+                                        bake=args.bake, model=model, identity=ident)))
+        return 0
     ident, _ = _identity_of(args.target, model, args)
     run(load_style(args.style), ident, parse_ranges(args.expressions), args.frames, args.out,
                args.template, model, render=not args.no_render, res=args.res)

@@ -1,0 +1,59 @@
+"""Fixtures of the export tests: two exports made once per session (the D_T evaluations of a rig
+take ~10-20 s on two cores), the tools' availability."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MI_LEGO_DATA", "/work/shared/ict_facekit")
+
+
+@pytest.fixture(scope="session")
+def model():
+    from mi_lego.face import FaceModel
+
+    try:
+        return FaceModel("head")
+    except Exception as e:  # no data on this machine
+        pytest.skip(f"ICT-FaceKit data not available: {e}")
+
+
+@pytest.fixture(scope="session")
+def exports(tmp_path_factory, model):
+    """``glb``: big_eyes on identity:0, head template, the demo clip, baked; ``gltf``: D_S (no
+    style), albedo texture, no clip, no pairs; their reports."""
+    from PIL import Image
+
+    from mi_lego.export import export_face
+
+    d = tmp_path_factory.mktemp("export")
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(d / "albedo.png")
+    rep = export_face(d / "big_eyes.glb", "big_eyes", "identity:0", bake=True, model=model)
+    rep2 = export_face(d / "plain.gltf", None, "identity:1", albedo=d / "albedo.png", clip=None, pairs=(), model=model)
+    return {"dir": d, "glb": d / "big_eyes.glb", "gltf": d / "plain.gltf", "report": rep, "report_gltf": rep2,
+            "albedo": d / "albedo.png"}
+
+
+def validator_or_skip():
+    from mi_lego.export.validate import validator_available
+
+    why = validator_available()
+    if why:
+        pytest.skip(f"glTF-Validator not available: {why}")
+
+
+def chromium_or_skip() -> str:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[test]')")
+    exe = os.environ.get("MI_LEGO_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    if not exe:
+        pytest.skip("no Chromium browser installed (apt-get install -y chromium, or scripts/install_web_tools.sh); "
+                    "set MI_LEGO_CHROMIUM to use another one")
+    return exe
