@@ -98,10 +98,13 @@ def table1_markdown(res: dict, provenance: list[str]) -> str:
         row_names = ["gt"] + methods
         rows = []
         for m in row_names:
-            vals = [np.nanmean([res["identity"][s][m].get(k, np.nan) for s in res["identity"] if m in res["identity"][s]])
-                    for k in keys]
-            rows.append([("GT-stylized" if m == "gt" else METHOD_TITLES.get(m, m))] + [_f(v) for v in vals])
-        lines += _table(["row"] + keys, rows) + [""]
+            have = [s for s in res["identity"] if m in res["identity"][s]]
+            if not have:
+                continue
+            vals = [np.nanmean([res["identity"][s][m].get(k, np.nan) for s in have]) for k in keys]
+            rows.append([("GT-stylized" if m == "gt" else METHOD_TITLES.get(m, m)), str(len(have))]
+                        + [_f(v) for v in vals])
+        lines += _table(["row", "styles"] + keys, rows) + [""]
     if res["rank_correlation"]:
         lines += ["## Can the scores be trusted? Spearman correlation with the GT judges across (style, method) rows",
                   "", "A trustworthy style score correlates negatively with the GT error and positively with the "

@@ -408,7 +408,7 @@ def task_identity(cfg: dict, out: Path, deps: dict) -> None:
     targets = torch.from_numpy(np.stack([_load(deps[f"target.{f}"][0])["verts"] for f in faces]))
     rows = {"gt": torch.from_numpy(np.stack([_load(deps[f"gt.{cfg['style']}.{f}"][0])["gt"] for f in faces]))}
     for m in cfg["methods"]:
-        r = _load(deps[f"method.{cfg['style']}.{m}"][0])
+        r = _load(next(p for p in deps[f"method.{cfg['style']}.{m}"] if str(p).endswith(".npz")))
         names = list(r["faces"])
         if len(names):
             rows[m] = torch.from_numpy(np.stack([r["out"][names.index(f)] for f in faces]))
@@ -439,6 +439,13 @@ def task_identity(cfg: dict, out: Path, deps: dict) -> None:
 
 
 # -- the task graph ------------------------------------------------------------------------------
+def _sha256(path: Path) -> str:
+    """Content hash of a file ("" when missing): part of a task's config, so its rows follow the file."""
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else ""
+
+
 def build_tasks(cfg: Table1Config, out: Path):
     """The list of :class:`mi_lego.batch.Task` for ``cfg`` (outputs relative to ``out``)."""
     from ..batch import Task
@@ -469,6 +476,7 @@ def build_tasks(cfg: Table1Config, out: Path):
                 if cfg.cached_only and not (run / "D_T.pt").is_file():
                     continue
                 mcfg["run"] = str(run)
+                mcfg["run_sha256"] = _sha256(run / "D_T.pt")  # a re-fine-tuned D_T reruns its rows
                 if run.parent == ft_dir:  # not shipped: fine-tuned once, cached in ft_dir
                     tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",
                                       {"style": style, "variant": variant, "run": str(run),
@@ -477,6 +485,7 @@ def build_tasks(cfg: Table1Config, out: Path):
                     deps.append(f"finetune.{style}.{variant}")
                 tasks.append(Task(f"expr.{style}.{method}", fn + "task_expression",
                                   {**base, "style": style, "method": method, "run": str(run),
+                                   "run_sha256": mcfg["run_sha256"],
                                    "expression_identities": cfg.expression_identities},
                                   (f"expr/{style}.{method}.json",),
                                   tuple(d for d in deps if d.startswith("finetune."))))
@@ -484,10 +493,12 @@ def build_tasks(cfg: Table1Config, out: Path):
                               (f"rows/{style}.{method}.json", f"rows/{style}.{method}.npz"), tuple(deps)))
         if (cfg.dlib or cfg.encoder_scores) and "original" in cfg.forms:
             deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
-            have = [m for m in cfg.methods if any(t.key == f"method.{style}.{m}" for t in tasks)]
+            mtasks = {t.key.rpartition(".")[2]: t for t in tasks if t.key.startswith(f"method.{style}.")}
+            have = [m for m in cfg.methods if m in mtasks]
+            shas = {m: mtasks[m].config.get("run_sha256", "") for m in have}  # rows change -> rerun
             deps += [f"method.{style}.{m}" for m in have]
             tasks.append(Task(f"identity.{style}", fn + "task_identity",
-                              {"style": style, "faces": faces, "methods": have, "dlib": cfg.dlib,
+                              {"style": style, "faces": faces, "methods": have, "run_sha256": shas, "dlib": cfg.dlib,
                                "encoder_scores": cfg.encoder_scores, "encoder": cfg.encoder, "clip": cfg.clip,
                                "res": cfg.res},
                               (f"identity/{style}.json",), tuple(deps)))
@@ -556,7 +567,7 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
         summary[m]["styles"] = have
     corr = {}
     pairs = [(s, m) for s in identity for m in identity[s] if m != "gt" and m in cells.get(s, {})]
-    score_keys = sorted({k for s, m in pairs for k in identity[s][m]})
+    score_keys = sorted({k for s, m in pairs for k in identity[s][m] if not k.endswith("_found")})
     for k in score_keys:
         xs = [identity[s][m].get(k, float("nan")) for s, m in pairs]
         for judge in ("face_mean", "style_fraction"):
