@@ -14,7 +14,7 @@ import sys
 
 from ..errors import MiLegoError
 
-COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego", "batch", "export")
+COMMAND_MODULES = ("data", "face", "meshes", "demo", "evaluate", "pretrain", "encode", "render", "lego", "batch", "export", "reconstruct")
 
 
 class CLIError(MiLegoError):

@@ -57,8 +57,8 @@ def register(sub) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="override a config key")
     p.set_defaults(func=finetune)
 
-    p = sub.add_parser("stylize", help="stylize a target mesh with a fine-tuned style")
-    p.add_argument("target")
+    p = sub.add_parser("stylize", help="stylize a target mesh (or a `mi-lego reconstruct` folder) with a fine-tuned style")
+    p.add_argument("target", help="target mesh, or a reconstruct output folder (keeps the albedo)")
     p.add_argument("--style", required=True, help="style run folder (runs/<name>) or D_T checkpoint")
     p.add_argument("--out", required=True, help="output mesh (.obj)")
     p.add_argument("--template", default="head", help="head | narrow | loop1 | simplified | PATH.obj")
@@ -238,8 +238,14 @@ def stylize(args) -> int:
 
     from ..face import FaceModel
     from ..mesh import save_mesh
+    from ..reconstruct.stylize_photo import is_reconstruction, stylize_photo
     from ..stylize import load_style, stylize_target
 
+    if is_reconstruction(args.target):  # a `mi-lego reconstruct` folder: keeps the person's albedo (UVs)
+        r = stylize_photo(args.target, load_style(args.style), args.out, neutral=args.neutral)
+        print(f"stylize {args.target} with {r['style']}: wrote {r['mesh']} (+ albedo.png) and {r['render']} "
+              "(reconstruction | stylized, eval rig front camera, new light)")
+        return 0
     model = FaceModel("head")
     style = load_style(args.style)
     expr = torch.zeros(1, model.n_expression) if args.neutral else None

@@ -1,0 +1,43 @@
+"""``mi-lego reconstruct``: photo(s) of one person -> textured ICT-FaceKit face (docs/reconstruct.md)."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    from ..reconstruct.detect import MIN_EYE_PX
+
+    p = sub.add_parser("reconstruct", help="photo(s) of one person -> mesh with UV albedo, lighting, fit report")
+    p.add_argument("photos", nargs="+", metavar="PHOTO", help="PNG / JPEG photos of one person")
+    p.add_argument("--out", required=True, help="output folder (mesh.obj, albedo.png, figure.png, reconstruction.json)")
+    p.add_argument("--face", type=int, help="which face when a photo holds several (0 = largest; default: largest)")
+    p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
+                   help="refuse faces with fewer pixels between the eye centres")
+    p.add_argument("--res", type=int, default=160, help="render / crop size of the photometric fit (pixels)")
+    p.add_argument("--iters", type=int, default=60, help="photometric iterations")
+    p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
+    p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..reconstruct import reconstruct
+
+    if args.res < 32 or args.iters < 0 or args.lm_iters < 1 or args.spp < 1:
+        from . import CLIError
+
+        raise CLIError("--res must be >= 32, --iters >= 0, --lm-iters >= 1, --spp >= 1")
+    r = reconstruct(args.photos, args.out, face=args.face, min_eye_px=args.min_eye_px, res=args.res,
+                    iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet)
+    for path, notes in r["notes"].items():
+        for n in notes:
+            print(f"note: {path}: {n}")
+    m = r["metrics"]["photometric"]
+    lm = ", ".join(f"{x['landmark_rms_pct_eye']:.1f}" for x in m)
+    ps = ", ".join(f"{x['psnr_mask_db']:.1f}" for x in m)
+    print(f"reconstruct: {len(r['photos'])} photo(s) in {r['timings_s']['total']:.0f} s; landmark RMS {lm} % of the "
+          f"eye distance; photo PSNR on the face mask {ps} dB; wrote {args.out}/ (mesh.obj, neutral.obj, albedo.png, "
+          f"figure.png, reconstruction.json)")
+    print(f"note: {r['licence']}")
+    return 0

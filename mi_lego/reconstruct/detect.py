@@ -1,0 +1,94 @@
+"""dlib face detection and the 68-point landmarks (iBUG 300-W markup).
+
+dlib's HOG frontal-face detector (CC0) finds the faces; ``shape_predictor_68_face_landmarks.dat``
+(in ``face_recognition_models``) places the 68 points. That model was trained on the iBUG 300-W
+data set, whose licence allows research use only: it is part of the optional ``[dlib]`` extra and
+reconstruction says so (docs/reconstruct.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .image import Photo, ReconstructError
+
+#: Smallest distance between the eye centres (pixels) a photo's face may have (default).
+MIN_EYE_PX = 80.0
+LANDMARK_FILE = "shape_predictor_68_face_landmarks.dat"
+
+
+@dataclass
+class Detection:
+    """One face in a photo: ``landmarks`` float64 (68, 2) pixel (x, y); ``box`` (x0, y0, x1, y1);
+    ``n_faces`` found in the photo, ``index`` of the one taken (0 = largest), ``eye_px``."""
+
+    landmarks: np.ndarray
+    box: tuple[int, int, int, int]
+    n_faces: int
+    index: int
+    eye_px: float
+    score: float
+
+
+def eye_distance(lm: np.ndarray) -> float:
+    """Distance (pixels) between the eye centres (mean of points 36-41 and 42-47)."""
+    return float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0)))
+
+
+class LandmarkDetector:
+    """dlib HOG detector + 68-point shape predictor (loaded once)."""
+
+    def __init__(self, upsample: int = 1):
+        from ..errors import import_extra
+        from ..eval.dlib_id import models_dir
+
+        dlib = import_extra("dlib", "dlib")
+        path = models_dir() / LANDMARK_FILE
+        if not path.is_file():
+            raise ReconstructError(f"{path}: dlib's 68-point landmark model is missing "
+                                   "(pip install face_recognition_models)")
+        self._dlib = dlib
+        self.detector = dlib.get_frontal_face_detector()
+        self.predictor = dlib.shape_predictor(str(path))
+        self.upsample = int(upsample)
+
+    def faces(self, rgb: np.ndarray) -> list[tuple[tuple[int, int, int, int], float]]:
+        """Boxes ``(x0, y0, x1, y1)`` and scores of every face, largest first."""
+        img = np.ascontiguousarray(rgb, dtype=np.uint8)
+        rects, scores, _ = self.detector.run(img, self.upsample, 0.0)
+        if not len(rects) and max(img.shape[:2]) < 1200:  # small photo: one more pyramid level
+            rects, scores, _ = self.detector.run(img, self.upsample + 1, 0.0)
+        out = [((r.left(), r.top(), r.right(), r.bottom()), float(s)) for r, s in zip(rects, scores)]
+        return sorted(out, key=lambda b: (-(b[0][2] - b[0][0]) * (b[0][3] - b[0][1]), -b[1]))
+
+    def landmarks(self, rgb: np.ndarray, box) -> np.ndarray:
+        r = self._dlib.rectangle(*[int(v) for v in box])
+        s = self.predictor(np.ascontiguousarray(rgb, dtype=np.uint8), r)
+        return np.array([[p.x, p.y] for p in s.parts()], dtype=np.float64)
+
+    def detect(self, photo: Photo, face: int | None = None, min_eye_px: float = MIN_EYE_PX) -> Detection:
+        """The face to reconstruct: ``face`` (0 = largest) or the largest one (``photo.notes`` says
+        when there were several). Raises :class:`ReconstructError` for no face, a ``face`` index
+        out of range, or a face smaller than ``min_eye_px`` between the eyes."""
+        found = self.faces(photo.rgb)
+        name = photo.path
+        if not found:
+            raise ReconstructError(f"{name}: no face found (dlib's frontal detector needs a roughly "
+                                   "frontal, unoccluded face)")
+        if face is not None and not 0 <= int(face) < len(found):
+            raise ReconstructError(f"{name}: --face {face} but the photo has {len(found)} face(s) "
+                                   f"(0 .. {len(found) - 1}, largest first)")
+        k = 0 if face is None else int(face)
+        box, score = found[k]
+        lm = self.landmarks(photo.rgb, box)
+        eye = eye_distance(lm)
+        if len(found) > 1:
+            photo.notes.append(f"{len(found)} faces found; took #{k} ({'the largest' if face is None else '--face'}, "
+                               f"box {box[2] - box[0]} px wide; choose another with --face K, 0 = largest)")
+        if eye < float(min_eye_px):
+            raise ReconstructError(f"{name}: the face is too small: {eye:.0f} px between the eyes "
+                                   f"(< {min_eye_px:g}); use a larger photo, or --min-eye-px {max(int(eye) - 1, 1)} "
+                                   "to accept it")
+        return Detection(lm, tuple(int(v) for v in box), len(found), k, eye, score)

@@ -1,0 +1,168 @@
+"""The initial fit: identity, expression, head pose and focal length to 68 2D landmarks.
+
+Camera model (pinhole, one per photo, pixels of the full photo): a face-model point ``v``
+(normalised frame, y up, face toward +z) goes to camera space ``x = R v + t`` (the camera sits
+at the origin looking down -z, y up), and to pixel ``(cx + f x/(-z), cy - f y/(-z))`` with the
+principal point ``(cx, cy)`` at the photo's centre. ``R`` is an axis-angle vector ``rvec``.
+
+Loss: a robust (Charbonnier / pseudo-Huber) landmark distance in units of the detected eye
+distance, the jaw contour (points 0-16, which do not slide along the 3D jaw here) down-weighted,
+plus Gaussian priors on identity (ICT's modes are unit-variance), an L1 prior on the (sparse,
+[0, 1]-clamped) expression weights and a log-normal prior on the focal length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+#: Per-landmark weights: the contour 0-16 (chin 8 a little more) is down-weighted.
+CONTOUR, CONTOUR_WEIGHT, CHIN_WEIGHT = list(range(17)), 0.3, 0.6
+#: Focal-length prior: f ~ FOCAL_PRIOR x max(W, H) (about a 37 deg horizontal field of view on
+#: a square photo), log-sd FOCAL_LOG_SD.
+FOCAL_PRIOR, FOCAL_LOG_SD = 1.5, 0.35
+
+
+def landmark_weights() -> torch.Tensor:
+    w = torch.ones(68)
+    w[CONTOUR] = CONTOUR_WEIGHT
+    w[8] = CHIN_WEIGHT
+    return w
+
+
+def rodrigues(rvec: torch.Tensor) -> torch.Tensor:
+    """Axis-angle (..., 3) -> rotation matrices (..., 3, 3), differentiable at 0."""
+    theta2 = (rvec * rvec).sum(-1, keepdim=True)
+    theta = torch.sqrt(theta2 + 1e-12)
+    k = rvec / theta
+    K = torch.zeros(rvec.shape[:-1] + (3, 3), dtype=rvec.dtype)
+    K[..., 0, 1], K[..., 0, 2] = -k[..., 2], k[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = k[..., 2], -k[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -k[..., 1], k[..., 0]
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=rvec.dtype).expand_as(K)
+    return eye + s * K + (1 - c) * (K @ K)
+
+
+def to_camera(verts: torch.Tensor, rvec: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Model-frame ``verts`` (N, 3) -> camera space (N, 3)."""
+    return verts @ rodrigues(rvec).T + t
+
+
+def project(xc: torch.Tensor, f, cx: float, cy: float) -> torch.Tensor:
+    """Camera-space points (N, 3) -> pixels (N, 2) (x right, y down)."""
+    z = (-xc[:, 2]).clamp_min(1e-4)
+    return torch.stack([cx + f * xc[:, 0] / z, cy - f * xc[:, 1] / z], -1)
+
+
+@dataclass
+class Camera:
+    """One photo's camera: ``rvec``, ``t`` float64 (3,); ``f`` pixels; ``cx``, ``cy``; ``size`` (W, H)."""
+
+    rvec: np.ndarray
+    t: np.ndarray
+    f: float
+    cx: float
+    cy: float
+    size: tuple[int, int]
+
+    def to_dict(self) -> dict:
+        W = self.size[0]
+        return {"rvec": [float(x) for x in self.rvec], "t": [float(x) for x in self.t], "focal_px": float(self.f),
+                "principal_point": [float(self.cx), float(self.cy)], "size": list(self.size),
+                "fov_x_deg": math.degrees(2 * math.atan(W / 2 / self.f))}
+
+
+@dataclass
+class LandmarkFit:
+    """Result: ``identity`` (n_id,), ``expression`` (P, n_exp), ``cameras`` (P), ``rms_px`` (P,)
+    landmark RMS in pixels and ``rms_eye`` in units of the eye distance."""
+
+    identity: np.ndarray
+    expression: np.ndarray
+    cameras: list[Camera]
+    rms_px: np.ndarray
+    rms_eye: np.ndarray
+
+
+def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
+    return torch.sqrt(r2 + eps * eps) - eps
+
+
+def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int]], *, iters: int = 400,
+                  w_id: float = 2e-3, w_exp: float = 2e-3, share_expression: bool = False,
+                  focal: float | None = None, progress=None) -> LandmarkFit:
+    """Fit ``model`` (a :class:`mi_lego.face.FaceModel`) to 68-point ``landmarks`` (P arrays (68, 2),
+    pixels) of P photos of one person (sizes (W, H)). One identity; expression, pose and focal
+    length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels)."""
+    P = len(landmarks)
+    lm_idx = model.landmarks
+    nb = model.neutral[lm_idx].double()  # (68, 3)
+    Bi = model.identity_basis.reshape(model.n_identity, -1, 3)[:, lm_idx].double()
+    Be = model.expression_basis.reshape(model.n_expression, -1, 3)[:, lm_idx].double()
+    tgt = [torch.as_tensor(l, dtype=torch.float64) for l in landmarks]
+    eyes = torch.tensor([float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in landmarks],
+                        dtype=torch.float64)
+    w = landmark_weights().double()
+    eye3 = float(torch.linalg.norm(nb[36:42].mean(0) - nb[42:48].mean(0)))
+    f0 = [float(focal) if focal else FOCAL_PRIOR * max(W, H) for (W, H) in sizes]
+    cxy = [(W / 2.0, H / 2.0) for (W, H) in sizes]
+    t_init = []
+    for p in range(P):
+        z = f0[p] * eye3 / float(eyes[p])
+        c = tgt[p][17:].mean(0)  # inner landmarks' centroid
+        m3 = nb[17:].mean(0)
+        t_init.append([float((c[0] - cxy[p][0]) * z / f0[p] - m3[0]), float(-(c[1] - cxy[p][1]) * z / f0[p] - m3[1]),
+                       -z - float(m3[2])])
+    ident = torch.zeros(model.n_identity, dtype=torch.float64, requires_grad=True)
+    expr = torch.zeros(1 if share_expression else P, model.n_expression, dtype=torch.float64, requires_grad=True)
+    rvec = torch.zeros(P, 3, dtype=torch.float64, requires_grad=True)
+    t = torch.tensor(t_init, dtype=torch.float64, requires_grad=True)
+    logf = torch.tensor([math.log(x) for x in f0], dtype=torch.float64, requires_grad=focal is None)
+    logf0 = torch.tensor([math.log(FOCAL_PRIOR * max(W, H)) for (W, H) in sizes], dtype=torch.float64)
+
+    def loss_fn(stage: int):
+        pts = nb + torch.einsum("k,kvc->vc", ident, Bi)
+        total = 0.0
+        per = []
+        for p in range(P):
+            e = expr[0 if share_expression else p]
+            v = pts + torch.einsum("k,kvc->vc", e, Be)
+            uv = project(to_camera(v, rvec[p], t[p]), torch.exp(logf[p]), *cxy[p])
+            r2 = ((uv - tgt[p]) ** 2).sum(-1) / eyes[p] ** 2
+            per.append(r2.detach())
+            total = total + (w * _charbonnier(r2)).sum() / w.sum()
+        total = total / P
+        if focal is None:
+            total = total + 1e-3 * (((logf - logf0) / FOCAL_LOG_SD) ** 2).mean()
+        if stage:
+            total = total + w_id * (ident ** 2).mean() + w_exp * expr.abs().mean()
+        return total, per
+
+    rigid = [rvec, t] + ([logf] if focal is None else [])
+    opt = torch.optim.Adam(rigid, lr=0.02)
+    n_rigid = max(iters // 4, 1)
+    for i in range(iters):
+        if i == n_rigid:
+            opt = torch.optim.Adam([{"params": rigid, "lr": 0.01}, {"params": [ident, expr], "lr": 0.05}])
+        opt.zero_grad()
+        loss, _ = loss_fn(int(i >= n_rigid))
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            expr.clamp_(0.0, 1.0)
+            ident.clamp_(-4.0, 4.0)
+        if progress is not None:
+            progress(1)
+    with torch.no_grad():
+        _, per = loss_fn(1)
+    rms_eye = np.array([float(torch.sqrt(r.mean())) for r in per])
+    cams = [Camera(rvec[p].detach().numpy().copy(), t[p].detach().numpy().copy(), float(torch.exp(logf[p].detach())),
+                   cxy[p][0], cxy[p][1], tuple(sizes[p])) for p in range(P)]
+    ex = expr.detach().numpy()
+    if share_expression:
+        ex = np.repeat(ex, P, axis=0)
+    return LandmarkFit(ident.detach().numpy().copy(), ex.copy(), cams, rms_eye * eyes.numpy(), rms_eye)

@@ -1,0 +1,256 @@
+"""Photometric refinement through Mitsuba: shape and expression coefficients, head pose, a UV
+albedo texture and constant + directional lighting, fitted to the photo(s) on the face mask.
+
+The face-model mesh is rendered in camera space by :class:`mi_lego.reconstruct.scene.PhotoScene`
+(``direct_projective``: the gradients include visibility / silhouette terms). The focal length
+comes from the landmark fit and stays fixed here; the light's direction is estimated once per
+photo by a linear first-order spherical-harmonic fit (photo intensity vs. vertex normals) and
+its colour / strength and the ambient term are optimised. Regularisers: Gaussian identity prior,
+L1 expression prior, the landmark term of the initial fit, albedo smoothness (squared texel
+differences), left-right albedo symmetry (ICT's face UV tile is mirror-symmetric in u) and a
+pull of the texture toward its mean colour where the photo does not constrain it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .landmark_fit import Camera, LandmarkFit, landmark_weights, project, to_camera
+
+#: Albedo texture (H, W): ICT's two UDIM tiles side by side (u in [0, 2] -> [0, 1]).
+TEX_SHAPE = (128, 256)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(np.asarray(x, dtype=np.float64), 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted smooth normals (V, 3) of ``verts`` (V, 3), differentiable."""
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    fn = torch.cross(b - a, c - a, dim=-1)
+    n = torch.zeros_like(verts)
+    for k in range(3):
+        n = n.index_add(0, faces[:, k], fn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+@dataclass
+class Crop:
+    """A square crop of a photo resampled to ``res``: ``x0, y0`` (photo pixels of the crop's corner),
+    ``scale`` (crop pixels per photo pixel), the crop's ``image`` float (res, res, 3) linear,
+    ``srgb`` uint8, ``valid`` (res, res) inside the photo, ``mask`` (res, res) the face mask."""
+
+    x0: float
+    y0: float
+    scale: float
+    image: np.ndarray
+    srgb: np.ndarray
+    valid: np.ndarray
+    mask: np.ndarray
+
+    def camera_in_crop(self, cam: Camera, res: int) -> tuple[float, tuple[float, float], float, float, float]:
+        """(fov_x deg, Mitsuba principal-point offsets, f, cx, cy) of ``cam`` seen through the crop."""
+        f = cam.f * self.scale
+        cx, cy = (cam.cx - self.x0) * self.scale, (cam.cy - self.y0) * self.scale
+        fov = math.degrees(2 * math.atan(res / 2 / f))
+        # measured convention of Mitsuba 3.9's perspective sensor (tests/reconstruct/test_scene.py)
+        return fov, ((res / 2 - cx) / res, (res / 2 - cy) / res), f, cx, cy
+
+
+def face_mask(lm_crop: np.ndarray, res: int) -> np.ndarray:
+    """Skin mask (res, res) bool: the hull of jaw + brows, minus the eyes and the inner mouth."""
+    from skimage.draw import polygon
+
+    m = np.zeros((res, res), bool)
+    outline = np.concatenate([lm_crop[0:17], lm_crop[26:16:-1]])
+    rr, cc = polygon(outline[:, 1], outline[:, 0], (res, res))
+    m[rr, cc] = True
+    for idx, grow in ((list(range(36, 42)), 1.6), (list(range(42, 48)), 1.6), (list(range(60, 68)), 1.3)):
+        p = lm_crop[idx]
+        c = p.mean(0)
+        p = c + (p - c) * grow
+        rr, cc = polygon(p[:, 1], p[:, 0], (res, res))
+        m[rr, cc] = False
+    return m
+
+
+def make_crop(rgb: np.ndarray, lm: np.ndarray, res: int, margin: float = 1.7) -> tuple[Crop, np.ndarray]:
+    """Square crop around the landmarks (side = ``margin`` x their larger extent); returns the crop
+    and the landmarks in crop pixels."""
+    from PIL import Image
+
+    lo, hi = lm.min(0), lm.max(0)
+    c = (lo + hi) / 2
+    side = float(margin * max(hi - lo))
+    x0, y0 = float(c[0] - side / 2), float(c[1] - side / 2)
+    scale = res / side
+    box = (x0, y0, x0 + side, y0 + side)
+    im = Image.fromarray(rgb).transform((res, res), Image.Transform.EXTENT, box, Image.Resampling.BILINEAR)
+    ones = Image.fromarray(np.full(rgb.shape[:2], 255, np.uint8)).transform((res, res), Image.Transform.EXTENT, box,
+                                                                              Image.Resampling.BILINEAR)
+    srgb = np.asarray(im, dtype=np.uint8)
+    valid = np.asarray(ones) > 250
+    lmc = (lm - [x0, y0]) * scale
+    mask = face_mask(lmc, res) & valid
+    return Crop(x0, y0, scale, srgb_to_linear(srgb / 255.0).astype(np.float32), srgb, valid, mask), lmc
+
+
+def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f: float, cx: float, cy: float):
+    """Direction the light travels (camera space, unit) from a first-order SH fit of the photo's
+    luminance against the normals of the vertices that project into the face mask."""
+    res = crop.mask.shape[0]
+    z = np.maximum(-verts_cam[:, 2], 1e-4)
+    u, v = cx + f * verts_cam[:, 0] / z, cy - f * verts_cam[:, 1] / z
+    iu, iv = np.floor(u).astype(int), np.floor(v).astype(int)
+    ok = (iu >= 0) & (iu < res) & (iv >= 0) & (iv < res)
+    ok[ok] &= crop.mask[iv[ok], iu[ok]]
+    view = -verts_cam / np.linalg.norm(verts_cam, axis=1, keepdims=True)
+    ok &= (normals_cam * view).sum(1) > 0.2
+    if ok.sum() < 50:
+        return np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
+    lum = crop.image[iv[ok], iu[ok]] @ np.array([0.2126, 0.7152, 0.0722])
+    A = np.concatenate([np.ones((ok.sum(), 1)), normals_cam[ok]], 1)
+    coef, *_ = np.linalg.lstsq(A, lum, rcond=None)
+    d = coef[1:]
+    if np.linalg.norm(d) < 1e-6:
+        d = np.array([0.0, 0.0, 1.0])
+    d = d / np.linalg.norm(d)
+    return -d  # travel direction: from the light toward the face
+
+
+@dataclass
+class PhotoFit:
+    identity: np.ndarray
+    expression: np.ndarray  # (P, n_exp)
+    cameras: list[Camera]
+    albedo: np.ndarray  # (H, W, 3) linear
+    ambient: np.ndarray  # (P, 3)
+    sun: np.ndarray  # (P, 3)
+    sun_dir_cam: np.ndarray  # (P, 3)
+    renders: list[np.ndarray]  # linear (res, res, 3) per photo
+    history: list[float]
+    metrics: list[dict]
+
+
+def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
+           iters: int = 60, spp: int = 8, w_lm: float = 0.5, w_id: float = 2e-3, w_exp: float = 2e-3,
+           w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
+           fit_shape: bool = True, progress=None, seed: int = 0) -> PhotoFit:
+    """Photometric refinement of ``init`` against ``crops`` (see the module docstring)."""
+    from .scene import PhotoScene
+
+    P = len(crops)
+    src = torch.as_tensor(uvsplit.source)
+    faces_t = model.faces
+    uv = uvsplit.uv.copy()
+    uv[:, 0] /= 2.0
+    uv[:, 1] = 1.0 - uv[:, 1]
+    scenes, cam_info = [], []
+    for p in range(P):
+        fov, ppo, f, cx, cy = crops[p].camera_in_crop(init.cameras[p], res)
+        scenes.append(PhotoScene(uvsplit.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=spp))
+        cam_info.append((f, cx, cy))
+
+    ident = torch.tensor(init.identity, dtype=torch.float32, requires_grad=fit_shape)
+    expr = torch.tensor(init.expression, dtype=torch.float32, requires_grad=fit_shape)
+    rvec = torch.tensor(np.stack([c.rvec for c in init.cameras]), dtype=torch.float32, requires_grad=True)
+    tvec = torch.tensor(np.stack([c.t for c in init.cameras]), dtype=torch.float32, requires_grad=True)
+
+    with torch.no_grad():
+        v0 = model(ident[None], expr)
+        sun_dirs, base = [], []
+        for p in range(P):
+            vc = to_camera(v0[p], rvec[p], tvec[p])
+            n = vertex_normals(vc, faces_t)
+            sun_dirs.append(estimate_light(vc.numpy(), n.numpy(), crops[p], *cam_info[p]))
+            base.append(crops[p].image[crops[p].mask].mean(0))
+            scenes[p].set_sun(sun_dirs[p])
+    mean_col = np.mean(base, 0)
+    # initial albedo: the mean skin colour of the photos under a unit-ish shading guess
+    albedo0 = np.clip(mean_col / 0.9, 0.02, 0.98)
+    tex = torch.tensor(np.broadcast_to(albedo0, TEX_SHAPE + (3,)).copy(), dtype=torch.float32, requires_grad=True)
+    amb = torch.full((P, 3), 0.45, requires_grad=True)
+    sun = torch.full((P, 3), 1.6, requires_grad=True)
+
+    targets = [torch.from_numpy(c.image) for c in crops]
+    gam = [((t.clamp_min(0) + 1e-3) ** (1 / 2.2)) for t in targets]
+    masks = [torch.from_numpy(c.mask.astype(np.float32))[..., None] for c in crops]
+    lmt = [torch.as_tensor(l, dtype=torch.float32) for l in lm_full]
+    eyes = [float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in lm_full]
+    lw = landmark_weights()
+    groups = [{"params": [tex], "lr": lr_tex}, {"params": [amb, sun], "lr": 0.02},
+              {"params": [rvec], "lr": 0.002}, {"params": [tvec], "lr": 0.004}]
+    if fit_shape:
+        groups.append({"params": [ident], "lr": 0.02})
+        groups.append({"params": [expr], "lr": 0.01})
+    opt = torch.optim.Adam(groups)
+    W2 = TEX_SHAPE[1] // 2
+    history = []
+    for it in range(iters):
+        opt.zero_grad()
+        verts = model(ident[None], expr)  # (P, V, 3)
+        total = 0.0
+        for p in range(P):
+            vc = to_camera(verts[p], rvec[p], tvec[p])
+            n = vertex_normals(vc, faces_t)
+            img = scenes[p].render(vc[src], n[src], tex.clamp(0.0, 1.0), amb[p].clamp_min(0), sun[p].clamp_min(0),
+                                   seed=seed * 100003 + it * 31 + p)
+            g = (img.clamp_min(0) + 1e-3) ** (1 / 2.2)
+            r = (g - gam[p]) * masks[p]
+            photo = torch.sqrt(r * r + 1e-4).sum() / masks[p].sum().clamp_min(1) / 3
+            f = torch.tensor(init.cameras[p].f)
+            uvl = project(vc[model.landmarks], f, init.cameras[p].cx, init.cameras[p].cy)
+            r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
+            lm_loss = (lw * torch.sqrt(r2 + 4e-4)).sum() / lw.sum()
+            total = total + (photo + w_lm * lm_loss) / P
+        dx = tex[:, 1:] - tex[:, :-1]
+        dy = tex[1:] - tex[:-1]
+        face_tile = tex[:, :W2]
+        reg = (w_smooth * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
+               + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
+        if fit_shape:
+            reg = reg + w_id * (ident ** 2).mean() + w_exp * expr.abs().mean()
+        total = total + reg
+        total.backward()
+        opt.step()
+        with torch.no_grad():
+            expr.clamp_(0.0, 1.0)
+            ident.clamp_(-4.0, 4.0)
+            tex.clamp_(0.0, 1.0)
+        history.append(float(total.detach()))
+        if progress is not None:
+            progress(1)
+
+    renders, metrics = [], []
+    with torch.no_grad():
+        verts = model(ident[None], expr)
+        for p in range(P):
+            vc = to_camera(verts[p], rvec[p], tvec[p])
+            n = vertex_normals(vc, faces_t)
+            img = scenes[p].render_np(vc[src], n[src], tex, amb[p].clamp_min(0), sun[p].clamp_min(0), spp=32, seed=7)
+            renders.append(img)
+            m = crops[p].mask
+            e = linear_to_srgb(img)[m] - crops[p].srgb[m] / 255.0
+            mse = float((e ** 2).mean())
+            uvl = project(vc[model.landmarks], torch.tensor(init.cameras[p].f), init.cameras[p].cx,
+                          init.cameras[p].cy).numpy()
+            lm_rms = float(np.sqrt(((uvl - lm_full[p]) ** 2).sum(1).mean()))
+            metrics.append({"psnr_mask_db": float(10 * np.log10(1.0 / max(mse, 1e-12))),
+                            "mae_mask_srgb": float(np.abs(e).mean()), "landmark_rms_px": lm_rms,
+                            "landmark_rms_pct_eye": 100 * lm_rms / eyes[p], "mask_pixels": int(m.sum())})
+    cams = [Camera(rvec[p].detach().double().numpy(), tvec[p].detach().double().numpy(), init.cameras[p].f,
+                   init.cameras[p].cx, init.cameras[p].cy, init.cameras[p].size) for p in range(P)]
+    return PhotoFit(ident.detach().numpy().copy(), expr.detach().numpy().copy(), cams, tex.detach().numpy().copy(),
+                    amb.detach().clamp_min(0).numpy().copy(), sun.detach().clamp_min(0).numpy().copy(),
+                    np.stack(sun_dirs), renders, history, metrics)

@@ -1,0 +1,175 @@
+"""``reconstruct``: photo(s) of one person -> a textured, animatable ICT-FaceKit face.
+
+Steps: read the photos (:mod:`.image`), find the face and its 68 landmarks (:mod:`.detect`), fit
+identity / expression / pose / focal length to the landmarks (:mod:`.landmark_fit`), refine shape,
+expression, pose, a UV albedo texture and the lighting photometrically through Mitsuba
+(:mod:`.photometric`), and write
+
+- ``mesh.obj`` (+ ``mesh.mtl``): the fitted face (identity + expression of photo 1), ICT's UVs
+  (``vt`` u halved: both UDIM tiles in one texture), template vertex order (head region);
+- ``neutral.obj``: the same identity with a neutral expression (the avatar's rest shape);
+- ``albedo.png``: the albedo texture (sRGB);
+- ``figure.png``: per photo, crop / render / error map;
+- ``reconstruction.json``: coefficients, cameras, lighting, fit metrics, timings, notes.
+
+Every photo is read and its face found before anything is written: a bad input writes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_path, atomic_write_text
+from .detect import MIN_EYE_PX, Detection, LandmarkDetector
+from .image import Photo, ReconstructError, load_photo
+
+LICENCE_NOTE = ("dlib's 68-point landmark model (face_recognition_models) was trained on iBUG 300-W, "
+                "licensed for research use only")
+RESULT_JSON = "reconstruction.json"
+
+
+def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, detector=None):
+    """Read every photo and find its face; raises :class:`ReconstructError` before any output."""
+    if not paths:
+        raise ReconstructError("no photo given")
+    photos = [load_photo(p) for p in paths]
+    det = detector or LandmarkDetector()
+    dets = [det.detect(ph, face=face, min_eye_px=min_eye_px) for ph in photos]
+    return photos, dets
+
+
+def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
+                res: int = 160, iters: int = 60, lm_iters: int = 300, spp: int = 8, seed: int = 0,
+                progress: bool = True, photos_dets=None, model=None) -> dict:
+    """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record."""
+    import torch
+    from tqdm import tqdm
+
+    from ..export.uv import ict_uvs
+    from ..face import FaceModel
+    from .landmark_fit import fit_landmarks
+    from .photometric import make_crop, refine
+
+    t0 = time.perf_counter()
+    photos, dets = photos_dets or prepare(paths, face, min_eye_px)
+    t_detect = time.perf_counter() - t0
+    torch.manual_seed(seed)
+    model = model or FaceModel("head")
+    uvs = ict_uvs(model.faces.numpy(), model.n_verts)
+    P = len(photos)
+    bar = tqdm(total=lm_iters + iters, desc="reconstruct", unit="it", disable=not progress, leave=False)
+    try:
+        t1 = time.perf_counter()
+        init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
+                             progress=bar.update)
+        t_lm = time.perf_counter() - t1
+        crops = [make_crop(ph.rgb, d.landmarks, res)[0] for ph, d in zip(photos, dets)]
+        t2 = time.perf_counter()
+        fit = refine(model, uvs, crops, [d.landmarks for d in dets], init, res=res, iters=iters, spp=spp,
+                     progress=bar.update, seed=seed)
+        t_ph = time.perf_counter() - t2
+    finally:
+        bar.close()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        v_fit = model(torch.as_tensor(fit.identity)[None], torch.as_tensor(fit.expression[:1]))[0].numpy()
+        v_neu = model(torch.as_tensor(fit.identity)[None])[0].numpy()
+    write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
+    write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
+    write_albedo(out / "albedo.png", fit.albedo)
+    write_figure(out / "figure.png", crops, fit.renders)
+    from ..io import machine_info, package_versions
+
+    rec = {
+        "photos": [str(ph.path) for ph in photos],
+        "notes": {str(ph.path): ph.notes for ph in photos},
+        "detections": [{"box": list(d.box), "n_faces": d.n_faces, "face_index": d.index, "eye_px": d.eye_px,
+                        "landmarks": np.round(d.landmarks, 2).tolist()} for d in dets],
+        "model": {"region": model.region, "n_verts": model.n_verts, "uv": "ICT-FaceKit generic_neutral_mesh.obj, "
+                  "u halved (tile 1 -> [0, 0.5], tile 2 -> [0.5, 1])"},
+        "identity": fit.identity.tolist(),
+        "expression": [dict(zip(model.expression_names, map(float, e))) for e in fit.expression],
+        "cameras": [c.to_dict() for c in fit.cameras],
+        "lighting": [{"ambient_rgb": fit.ambient[p].tolist(), "sun_irradiance_rgb": fit.sun[p].tolist(),
+                      "sun_direction_camera": fit.sun_dir_cam[p].tolist(),
+                      "sun_direction_face": sun_in_face(fit.cameras[p], fit.sun_dir_cam[p]).tolist()}
+                     for p in range(P)],
+        "metrics": {"landmark_fit": {"rms_px": init.rms_px.tolist(), "rms_pct_eye": (100 * init.rms_eye).tolist()},
+                    "photometric": fit.metrics, "loss_first_last": [fit.history[0], fit.history[-1]]
+                    if fit.history else []},
+        "settings": {"res": res, "iters": iters, "lm_iters": lm_iters, "spp": spp, "seed": seed,
+                     "min_eye_px": min_eye_px, "face": face},
+        "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph,
+                      "total": time.perf_counter() - t0},
+        "licence": LICENCE_NOTE,
+        "versions": package_versions(), "machine": machine_info(),
+        "files": ["mesh.obj", "mesh.mtl", "neutral.obj", "albedo.png", "figure.png", RESULT_JSON],
+    }
+    atomic_write_text(out / RESULT_JSON, json.dumps(rec, indent=1))
+    return rec
+
+
+def sun_in_face(cam, d_cam: np.ndarray) -> np.ndarray:
+    """A camera-space direction in the face's own frame (undo the head rotation)."""
+    import torch
+
+    from .landmark_fit import rodrigues
+
+    R = rodrigues(torch.as_tensor(np.asarray(cam.rvec), dtype=torch.float64)).numpy()
+    return R.T @ np.asarray(d_cam, dtype=np.float64)
+
+
+def write_obj(path: Path, verts: np.ndarray, uvs, texture: str | None) -> None:
+    """OBJ with ``v`` in template order, ``vt`` per UV-split vertex (u halved), ``f v/vt``."""
+    uv = uvs.uv.astype(np.float64).copy()
+    uv[:, 0] /= 2.0
+    lines = [f"# mi-lego reconstruct: ICT-FaceKit head, {len(verts)} vertices, normalised frame"]
+    if texture:
+        mtl = path.with_suffix(".mtl")
+        atomic_write_text(mtl, f"newmtl face\nKd 1 1 1\nmap_Kd {texture}\n")
+        lines += [f"mtllib {mtl.name}", "usemtl face"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    fv = uvs.source[uvs.faces] + 1
+    ft = uvs.faces + 1
+    lines += [f"f {a}/{d} {b}/{e} {c}/{g}" for (a, b, c), (d, e, g) in zip(fv.tolist(), ft.tolist())]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_albedo(path: Path, albedo_linear: np.ndarray) -> None:
+    from PIL import Image
+
+    from .photometric import linear_to_srgb
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.round(linear_to_srgb(albedo_linear) * 255).astype(np.uint8)).save(tmp, format="PNG")
+
+
+def error_map(a_srgb: np.ndarray, b_srgb: np.ndarray, mask: np.ndarray, vmax: float = 0.25) -> np.ndarray:
+    """|a - b| (mean over RGB, sRGB units) as a uint8 RGB heat map (magma), 0 off the mask."""
+    from matplotlib import colormaps
+
+    e = np.abs(a_srgb.astype(np.float64) - b_srgb.astype(np.float64)).mean(-1) / 255.0
+    rgb = colormaps["magma"](np.clip(e / vmax, 0, 1))[..., :3]
+    rgb[~mask] *= 0.25
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def write_figure(path: Path, crops, renders) -> None:
+    """Rows of [photo crop | render | error map] (the error on the face mask, magma, 0..0.25)."""
+    from PIL import Image
+
+    from .photometric import linear_to_srgb
+
+    rows = []
+    for c, r in zip(crops, renders):
+        rs = np.round(linear_to_srgb(r) * 255).astype(np.uint8)
+        rows.append(np.concatenate([c.srgb, rs, error_map(rs, c.srgb, c.mask)], 1))
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.concatenate(rows, 0)).save(tmp, format="PNG")

@@ -1,0 +1,82 @@
+"""Real-photo check: reconstruct skimage.data.astronaut() and measure ID[dlib] between the photo and
+a render of the reconstruction (dlib's same-person threshold 0.6; target <= 0.5).
+
+Writes results/reconstruct_astronaut/ (the reconstruction), results/reconstruct_astronaut.json and
+docs/reconstruct_astronaut.png (photo crop | render | error map). The astronaut's eyes are 43 px
+apart, under the default --min-eye-px 80, so this run lowers it to 40 (and says so).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def main() -> int:
+    import skimage.data
+    from PIL import Image
+
+    from mi_lego.eval.dlib_id import DlibIdentity
+    from mi_lego.export.uv import ict_uvs
+    from mi_lego.face import FaceModel
+    from mi_lego.io import atomic_write_text
+    from mi_lego.reconstruct.landmark_fit import Camera, to_camera
+    from mi_lego.reconstruct.photometric import TEX_SHAPE, make_crop, srgb_to_linear, vertex_normals
+    from mi_lego.reconstruct.pipeline import reconstruct, write_figure
+    from mi_lego.reconstruct.scene import PhotoScene
+
+    photo = skimage.data.astronaut()
+    tmp = Path(tempfile.mkdtemp()) / "astronaut.png"
+    Image.fromarray(photo).save(tmp)
+    out = REPO / "results" / "reconstruct_astronaut"
+    rec = reconstruct([tmp], out, min_eye_px=40, progress=False)
+    model = FaceModel("head")
+    uvs = ict_uvs(model.faces.numpy(), model.n_verts)
+    res = 320
+    lm = np.asarray(rec["detections"][0]["landmarks"])
+    crop, _ = make_crop(photo, lm, res)
+    c = rec["cameras"][0]
+    cam = Camera(np.array(c["rvec"]), np.array(c["t"]), c["focal_px"], *c["principal_point"], tuple(c["size"]))
+    fov, ppo, *_ = crop.camera_in_crop(cam, res)
+    uv = uvs.uv.copy()
+    uv[:, 0] /= 2
+    uv[:, 1] = 1 - uv[:, 1]
+    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=64)
+    L = rec["lighting"][0]
+    sc.set_sun(L["sun_direction_camera"])
+    alb = srgb_to_linear(np.asarray(Image.open(out / "albedo.png").convert("RGB")) / 255.0).astype(np.float32)
+    ident = torch.tensor(rec["identity"], dtype=torch.float32)
+    ex = torch.tensor([[rec["expression"][0][n] for n in model.expression_names]], dtype=torch.float32)
+    with torch.no_grad():
+        vc = to_camera(model(ident[None], ex)[0], torch.tensor(c["rvec"], dtype=torch.float32),
+                       torch.tensor(c["t"], dtype=torch.float32))
+        n = vertex_normals(vc, model.faces)
+        src = torch.as_tensor(uvs.source)
+        img = sc.render_np(vc[src], n[src], torch.as_tensor(alb), np.array(L["ambient_rgb"], np.float32),
+                           np.array(L["sun_irradiance_rgb"], np.float32), spp=64, seed=1)
+    ident_dlib = DlibIdentity()
+    d_photo = ident_dlib.descriptor(photo, linear=False)
+    d_crop = ident_dlib.descriptor(crop.srgb, linear=False)
+    d_render = ident_dlib.descriptor(img)
+    dist = float(np.linalg.norm(d_photo - d_render)) if d_render is not None else None
+    dist_crop = float(np.linalg.norm(d_crop - d_render)) if (d_render is not None and d_crop is not None) else None
+    write_figure(REPO / "docs" / "reconstruct_astronaut.png", [crop], [img])
+    r = {"ID[dlib]_dist_photo_vs_render": dist, "ID[dlib]_dist_crop_vs_render": dist_crop,
+         "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
+         "pass": dist is not None and dist <= 0.5, "min_eye_px": 40, "eye_px": rec["detections"][0]["eye_px"],
+         "reconstruction": {k: rec[k] for k in ("metrics", "timings_s", "notes")}}
+    atomic_write_text(REPO / "results" / "reconstruct_astronaut.json", json.dumps(r, indent=1))
+    print(json.dumps(r, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

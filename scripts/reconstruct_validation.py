@@ -1,0 +1,293 @@
+"""Validation of `mi-lego reconstruct` against known truth -> results/reconstruct_validation.{md,json}.
+
+Synthetic photos: held-out face-model identities (FaceModel.sample_identity(seed=8000)), sparse
+expressions (seed 8001), procedural UV albedo textures, Mitsuba renders (512 px, fov 30 deg,
+64 spp) under several lights and head poses, with and without background clutter, JPEG q88.
+Each case is reconstructed by the same pipeline as the CLI (dlib landmarks included) and scored:
+
+- vertex error on the face region (ICT 'narrow', 6,706 vertices), mean distance in % of the 2.0
+  bounding-box diagonal of the normalised frame: after a rigid (rotation + translation) alignment
+  (the headline; the pose is the camera's), and after a similarity alignment (adds scale: what
+  the monocular depth / size ambiguity costs is the difference);
+- expression error: mean |w_fit - w_true| over the 53 ARKit weights (photo 1);
+- albedo error: mean CIEDE2000 over the face-region texels (colour-science), raw and after one
+  global gain (the albedo / light-intensity scale ambiguity);
+- relighting under a novel light and camera (front, light from the lower right): PSNR and SSIM
+  on the face mask, fitted mesh (rigidly aligned) + fitted albedo vs truth mesh + truth albedo;
+- landmark reprojection: the fitted model's 68 landmark vertices through the fitted camera vs
+  the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's.
+
+Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_validation.py`
+(about 10 minutes on 2 cores; `--quick` for a 2-case smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mi_lego.export.uv import ict_uvs  # noqa: E402
+from mi_lego.face import FaceModel  # noqa: E402
+from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
+from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E402
+from mi_lego.reconstruct.landmark_fit import project, rodrigues, to_camera  # noqa: E402
+from mi_lego.reconstruct.photometric import face_mask, linear_to_srgb, srgb_to_linear  # noqa: E402
+from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
+from mi_lego.reconstruct.synth import clutter, procedural_albedo, render_photo  # noqa: E402
+
+NARROW = 6706
+TARGETS = {"vertex_pct_1view": 1.0, "vertex_pct_3views": 0.7, "relit_psnr_db": 30.0, "landmark_pct_eye": 2.0}
+NOVEL_LIGHT = dict(sun_dir=(-0.55, 0.35, -0.75), sun=2.4, ambient=0.35)
+
+LIGHTS = [dict(sun_dir=(0.45, -0.45, -1.0), sun=2.0, ambient=0.45),
+          dict(sun_dir=(-0.6, -0.3, -0.9), sun=1.8, ambient=0.5),
+          dict(sun_dir=(0.1, -0.8, -0.7), sun=2.2, ambient=0.4)]
+
+
+def cases(quick: bool):
+    c = [dict(name="face0_front_plain", face=0, views=[0], light=0, clutter=False, expr_scale=0.0),
+         dict(name="face1_front_clutter_expr", face=1, views=[8], light=1, clutter=True, expr_scale=1.0),
+         dict(name="face2_front_clutter", face=2, views=[0], light=2, clutter=True, expr_scale=0.5),
+         dict(name="face2_3views_plain", face=2, views=[-25, 0, 25], light=2, clutter=False, expr_scale=0.5,
+              dist=2.8)]  # closer: at +-25 deg yaw and dist 3.0 the eyes are 78 px apart (< the 80 px check)
+    return c[:2] if quick else c
+
+
+def align(src: np.ndarray, dst: np.ndarray, scale: bool) -> np.ndarray:
+    """``src`` (N, 3) aligned to ``dst`` by rotation + translation (+ scale)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1, 1, d])
+    R = (U @ D @ Vt).T
+    s = (S * np.diag(D)).sum() / (a ** 2).sum() if scale else 1.0
+    return (s * (R @ a.T)).T + md, (s, R, md - s * (R @ ms))
+
+
+def texel_mask(model, uvs, shape) -> np.ndarray:
+    from skimage.draw import polygon
+
+    H, W = shape
+    m = np.zeros(shape, bool)
+    faces = uvs.faces[(uvs.source[uvs.faces] < NARROW).all(1)]
+    uv = uvs.uv
+    for tri in faces:
+        p = uv[tri]
+        rr, cc = polygon((1 - p[:, 1]) * H, p[:, 0] / 2 * W, shape)
+        m[rr, cc] = True
+    return m
+
+
+def ciede(a_lin: np.ndarray, b_lin: np.ndarray) -> np.ndarray:
+    import colour
+
+    def lab(x):
+        return colour.XYZ_to_Lab(colour.RGB_to_XYZ(np.clip(x, 1e-6, 1), "sRGB", apply_cctf_decoding=False))
+
+    return colour.delta_E(lab(a_lin), lab(b_lin), method="CIE 2000")
+
+
+def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=256):
+    from skimage.metrics import structural_similarity
+
+    fit_aligned, _ = align(fit_v[:NARROW], truth_v[:NARROW], scale=False)
+    _, (s, R, t) = align(fit_v[:NARROW], truth_v[:NARROW], scale=False)
+    fit_all = (R @ fit_v.T).T + t
+    imgs = {}
+    t_ref = None
+    for key, v, alb in (("truth", truth_v, truth_alb), ("fit", fit_all, fit_alb)):
+        ph = render_photo(cache, model, uvs, alb, np.zeros(model.n_identity), np.zeros(model.n_expression),
+                          size=size, jpeg_quality=100, spp=128, seed=3, verts_override=v, t_override=t_ref,
+                          **NOVEL_LIGHT)
+        t_ref = ph.t
+        imgs[key] = ph
+    tr, ft = imgs["truth"], imgs["fit"]
+    mask = face_mask(tr.landmarks, size) & tr.mask
+    a, b = tr.linear, ft.linear
+    sa, sb = linear_to_srgb(a), linear_to_srgb(b)
+    mse = ((sa - sb)[mask] ** 2).mean()
+    gain = float((a[mask] * b[mask]).sum() / max((b[mask] ** 2).sum(), 1e-12))
+    sbg = linear_to_srgb(b * gain)
+    mse_g = ((sa - sbg)[mask] ** 2).mean()
+    _, S = structural_similarity(sa, sb, channel_axis=-1, data_range=1.0, full=True)
+    return {"psnr_db": float(10 * np.log10(1 / mse)), "psnr_gain_db": float(10 * np.log10(1 / mse_g)),
+            "gain": gain, "ssim": float(S.mean(-1)[mask].mean()), "mask_px": int(mask.sum())}, (sa, sb, mask)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(REPO / "results" / "reconstruct_validation"))
+    ap.add_argument("--iters", type=int, default=60)
+    ap.add_argument("--iters-multi", type=int, default=40)
+    args = ap.parse_args()
+    t_all = time.perf_counter()
+    model = FaceModel("head")
+    uvs = ict_uvs(model.faces.numpy(), model.n_verts)
+    ids = model.sample_identity(3, 8000)
+    exprs = model.sample_expression(3, 8001, p_active=0.08, max_weight=0.6)
+    tmask = texel_mask(model, uvs, (128, 256))
+    det = LandmarkDetector()
+    cache: dict = {}
+    rows, figs = [], []
+    work = Path(tempfile.mkdtemp(prefix="recon_val_"))
+    for c in cases(args.quick):
+        k = c["face"]
+        alb = procedural_albedo(model, uvs, 8000 + k)
+        ex = (exprs[k] * c["expr_scale"]).numpy()
+        paths, truths = [], []
+        for j, yaw in enumerate(c["views"]):
+            bg = clutter(512, 100 * k + j) if c["clutter"] else None
+            ph = render_photo(cache, model, uvs, alb, ids[k].numpy(), ex, yaw_deg=yaw, background=bg, dist=c.get("dist", 3.0),
+                              seed=11 + j, **LIGHTS[c["light"]])
+            p = work / f"{c['name']}_{j}.jpg"
+            p.write_bytes(ph.jpeg)
+            paths.append(p)
+            truths.append(ph)
+        t0 = time.perf_counter()
+        out = work / c["name"]
+        row = {"case": c["name"], "views": c["views"], "clutter": c["clutter"], "light": LIGHTS[c["light"]]}
+        try:
+            rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
+                              progress=False, model=model)
+        except Exception as e:  # report a failed case plainly, keep going
+            row.update(error=f"{type(e).__name__}: {e}")
+            rows.append(row)
+            print(c["name"], "FAILED", e, flush=True)
+            continue
+        row["time_s"] = time.perf_counter() - t0
+        ident = torch.tensor(rec["identity"], dtype=torch.float32)
+        exf = torch.tensor([[e[n] for n in model.expression_names] for e in rec["expression"]], dtype=torch.float32)
+        with torch.no_grad():
+            v_fit = model(ident[None], exf[:1])[0].numpy()
+        v_true = truths[0].verts
+        raw = np.linalg.norm(v_fit[:NARROW] - v_true[:NARROW], axis=1).mean()
+        rig, _ = align(v_fit[:NARROW], v_true[:NARROW], scale=False)
+        sim, (s, _, _) = align(v_fit[:NARROW], v_true[:NARROW], scale=True)
+        row["vertex_pct_raw"] = float(100 * raw / 2.0)
+        row["vertex_pct"] = float(100 * np.linalg.norm(rig - v_true[:NARROW], axis=1).mean() / 2.0)
+        row["vertex_pct_with_scale"] = float(100 * np.linalg.norm(sim - v_true[:NARROW], axis=1).mean() / 2.0)
+        row["fitted_scale"] = float(s)
+        row["expression_mae"] = float(np.abs(exf[0].numpy() - ex).mean())
+        row["expression_mae_active"] = float(np.abs(exf[0].numpy() - ex)[ex > 0].mean()) if (ex > 0).any() else 0.0
+        from PIL import Image
+
+        alb_fit = srgb_to_linear(np.asarray(Image.open(out / "albedo.png").convert("RGB")) / 255.0)
+        de = ciede(alb_fit, alb)[tmask]
+        g = float((alb[tmask] * alb_fit[tmask]).sum() / (alb_fit[tmask] ** 2).sum())
+        row["albedo_de2000"] = float(de.mean())
+        row["albedo_de2000_gain"] = float(ciede(np.clip(alb_fit * g, 0, 1), alb)[tmask].mean())
+        row["albedo_gain"] = g
+        lm_pct, lm_dlib = [], []
+        for j, (tr, cam) in enumerate(zip(truths, rec["cameras"])):
+            with torch.no_grad():
+                vj = model(ident[None], exf[j:j + 1])[0]
+                vc = to_camera(vj, torch.tensor(cam["rvec"], dtype=torch.float32),
+                               torch.tensor(cam["t"], dtype=torch.float32))
+                uv = project(vc[model.landmarks], cam["focal_px"], *cam["principal_point"]).numpy()
+            e_true = eye_distance(tr.landmarks)
+            lm_pct.append(float(100 * np.sqrt(((uv - tr.landmarks) ** 2).sum(1).mean()) / e_true))
+            dl = np.asarray(rec["detections"][j]["landmarks"])
+            lm_dlib.append(float(100 * np.sqrt(((dl - tr.landmarks) ** 2).sum(1).mean()) / e_true))
+        row["landmark_pct_eye"] = float(np.mean(lm_pct))
+        row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
+        row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
+        rl, (sa, sb, m) = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
+        row["relit"] = rl
+        row["photo_psnr_mask_db"] = [m_["psnr_mask_db"] for m_ in rec["metrics"]["photometric"]]
+        rows.append(row)
+        figs.append((c["name"], sa, sb))
+        print(json.dumps(row), flush=True)
+    summary = summarise(rows)
+    out = Path(args.out)
+    rec = {"cases": rows, "summary": summary, "targets": TARGETS, "novel_light": NOVEL_LIGHT,
+           "time_s": time.perf_counter() - t_all, "versions": package_versions(), "machine": machine_info(),
+           "settings": {"iters": args.iters, "iters_multi": args.iters_multi, "seed_identity": 8000,
+                        "seed_expression": 8001, "photo": "512 px, fov 30 deg, 64 spp, JPEG q88"}}
+    atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
+    atomic_write_text(out.with_suffix(".md"), markdown(rec))
+    if figs:
+        from PIL import Image
+
+        strip = np.concatenate([np.concatenate([a, b], 0) for _, a, b in figs], 1)
+        Image.fromarray(np.round(strip * 255).astype(np.uint8)).save(out.with_name(out.name + "_relit.png"))
+    print(markdown(rec))
+    return 0
+
+
+def summarise(rows):
+    ok = [r for r in rows if "error" not in r]
+    one = [r for r in ok if len(r["views"]) == 1]
+    three = [r for r in ok if len(r["views"]) == 3]
+    s = {"failed_cases": [r["case"] for r in rows if "error" in r]}
+    if one:
+        s["vertex_pct_1view_mean"] = float(np.mean([r["vertex_pct"] for r in one]))
+    if three:
+        s["vertex_pct_3views_mean"] = float(np.mean([r["vertex_pct"] for r in three]))
+    if ok:
+        s["relit_psnr_db_mean"] = float(np.mean([r["relit"]["psnr_db"] for r in ok]))
+        s["landmark_pct_eye_mean"] = float(np.mean([r["landmark_pct_eye"] for r in ok]))
+    s["pass"] = {"vertex_1view": s.get("vertex_pct_1view_mean", 1e9) <= TARGETS["vertex_pct_1view"],
+                 "vertex_3views": s.get("vertex_pct_3views_mean", 1e9) <= TARGETS["vertex_pct_3views"],
+                 "relit_psnr": s.get("relit_psnr_db_mean", -1) >= TARGETS["relit_psnr_db"],
+                 "landmarks": s.get("landmark_pct_eye_mean", 1e9) <= TARGETS["landmark_pct_eye"]}
+    return s
+
+
+def markdown(rec) -> str:
+    L = ["# Reconstruction validation (synthetic photos, known truth)", "",
+         "Written by `scripts/reconstruct_validation.py`; method and definitions in its docstring and in "
+         "docs/reconstruct.md. Photos: " + rec["settings"]["photo"] + f"; iterations {rec['settings']['iters']} "
+         f"(1 view) / {rec['settings']['iters_multi']} (3 views); total run {rec['time_s']:.0f} s on "
+         f"{rec['machine']['cpu_count']} cores.", "",
+         "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "
+         "| relit PSNR dB (gain) | SSIM | landmarks % IOD | dlib vs truth % | f fit / true px | time s |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rec["cases"]:
+        if "error" in r:
+            L.append(f"| {r['case']} | {r['views']} | {r['clutter']} | FAILED: {r['error']} |||||||||||")
+            continue
+        L.append(f"| {r['case']} | {len(r['views'])} | {'yes' if r['clutter'] else 'no'} | {r['vertex_pct']:.2f} | "
+                 f"{r['vertex_pct_with_scale']:.2f} | {r['vertex_pct_raw']:.2f} | {r['expression_mae']:.3f} | "
+                 f"{r['albedo_de2000']:.1f} ({r['albedo_de2000_gain']:.1f}) | {r['relit']['psnr_db']:.1f} "
+                 f"({r['relit']['psnr_gain_db']:.1f}) | {r['relit']['ssim']:.3f} | {r['landmark_pct_eye']:.2f} | "
+                 f"{r['dlib_vs_truth_pct_eye']:.2f} | {r['focal_fit_px']:.0f} / {r['focal_true_px']:.0f} | "
+                 f"{r['time_s']:.0f} |")
+    s, t = rec["summary"], rec["targets"]
+    yn = {True: "PASS", False: "FAIL"}
+    L += ["", "## Against the targets", "",
+          "| target | measured | result |", "|---|---|---|",
+          f"| face-region vertex error, 1 frontal photo <= {t['vertex_pct_1view']} % | "
+          f"{s.get('vertex_pct_1view_mean', float('nan')):.2f} % | {yn[s['pass']['vertex_1view']]} |",
+          f"| face-region vertex error, 3 views <= {t['vertex_pct_3views']} % | "
+          f"{s.get('vertex_pct_3views_mean', float('nan')):.2f} % | {yn[s['pass']['vertex_3views']]} |",
+          f"| relit PSNR >= {t['relit_psnr_db']} dB | {s.get('relit_psnr_db_mean', float('nan')):.1f} dB | "
+          f"{yn[s['pass']['relit_psnr']]} |",
+          f"| landmark reprojection <= {t['landmark_pct_eye']} % IOD | {s.get('landmark_pct_eye_mean', float('nan')):.2f} % "
+          f"| {yn[s['pass']['landmarks']]} |", ""]
+    if s["failed_cases"]:
+        L.append(f"Failed cases: {', '.join(s['failed_cases'])}.")
+    L += ["Vertex % = mean vertex distance / 2.0 (the normalised frame's bounding-box diagonal) x 100 on ICT's "
+          "'narrow' face region, after a rigid alignment. '+scale' also fits a global scale: from one photo with "
+          "an unknown focal length, size and distance trade against each other, and the gap between the two "
+          "columns is what that depth ambiguity costs. 'raw' is without any alignment. Albedo and relighting "
+          "numbers in parentheses are after one global gain (the albedo / light-intensity ambiguity). "
+          "'dlib vs truth' is the detector's own error against the true projections of ICT's landmark vertices "
+          "(a systematic definition gap the fit inherits).", ""]
+    return "\n".join(L)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""Bad photos: one clear line each (MiLegoError via the CLI: exit 2), nothing written."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
+skimage_data = pytest.importorskip("skimage.data")
+from PIL import Image  # noqa: E402
+
+from mi_lego.cli import main  # noqa: E402
+from mi_lego.reconstruct import ReconstructError, load_photo  # noqa: E402
+from mi_lego.reconstruct.detect import LandmarkDetector  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def astronaut():
+    return skimage_data.astronaut()
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return LandmarkDetector()
+
+
+def _cli_fails(tmp_path, capsys, photo, *extra):
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(photo), "--out", str(out), "--quiet", *extra])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists(), "a failed reconstruction must write nothing"
+    return err
+
+
+def test_no_face(tmp_path, capsys):
+    p = tmp_path / "sky.png"
+    Image.fromarray(np.full((240, 320, 3), (90, 140, 220), np.uint8)).save(p)
+    assert "no face found" in _cli_fails(tmp_path, capsys, p)
+
+
+def test_unreadable_and_non_image(tmp_path, capsys, astronaut):
+    good = tmp_path / "a.png"
+    Image.fromarray(astronaut).save(good)
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(good.read_bytes()[:300])
+    assert "unreadable image" in _cli_fails(tmp_path, capsys, cut)
+    txt = tmp_path / "notes.jpg"
+    txt.write_text("not a picture\n")
+    assert "not an image" in _cli_fails(tmp_path, capsys, txt)
+    assert "no such file" in _cli_fails(tmp_path, capsys, tmp_path / "missing.png")
+    assert "a folder" in _cli_fails(tmp_path, capsys, tmp_path)
+
+
+def test_tiny_face(tmp_path, capsys, astronaut):
+    p = tmp_path / "small.png"
+    Image.fromarray(astronaut).resize((300, 300)).save(p)
+    err = _cli_fails(tmp_path, capsys, p, "--min-eye-px", "80")
+    assert "too small" in err and "between the eyes" in err
+
+
+def test_several_faces_largest_and_choice(tmp_path, capsys, astronaut, detector):
+    big = np.asarray(Image.fromarray(astronaut).resize((1024, 1024)))
+    pair = np.concatenate([big, astronaut[:, :, :][np.r_[0:512, 0:512]][:1024]], 1)
+    ph = load_photo(_save(tmp_path / "pair.png", pair))
+    d = detector.detect(ph, min_eye_px=40)
+    assert d.n_faces >= 2 and d.index == 0
+    assert d.eye_px > 70  # the big face, not the small one
+    assert any("faces found" in n and "--face" in n for n in ph.notes)
+    err = _cli_fails(tmp_path, capsys, tmp_path / "pair.png", "--face", "9")
+    assert "--face 9" in err
+
+
+def _save(p, a, **kw):
+    Image.fromarray(a).save(p, **kw)
+    return p
+
+
+def test_greyscale_and_16bit_are_converted(tmp_path, astronaut):
+    grey = np.asarray(Image.fromarray(astronaut).convert("L"))
+    ph = load_photo(_save(tmp_path / "g.png", grey))
+    assert ph.rgb.shape == astronaut.shape and ph.rgb.dtype == np.uint8
+    assert any("greyscale" in n for n in ph.notes)
+    p16 = tmp_path / "g16.png"
+    Image.fromarray(grey.astype(np.uint16) * 257).save(p16)
+    ph16 = load_photo(p16)
+    assert ph16.rgb.dtype == np.uint8 and any("16-bit" in n for n in ph16.notes)
+    assert np.abs(ph16.rgb[..., 0].astype(int) - grey).max() <= 1
+
+
+def test_exif_rotation_is_applied(tmp_path, astronaut, detector):
+    rot = np.ascontiguousarray(np.rot90(astronaut, 1))  # stored sideways ...
+    im = Image.fromarray(rot)
+    exif = im.getexif()
+    exif[0x0112] = 6  # ... and tagged "rotate 90 CW to display"
+    p = tmp_path / "r.jpg"
+    im.save(p, exif=exif, quality=95)
+    ph = load_photo(p)
+    assert any("EXIF orientation 6" in n for n in ph.notes)
+    assert np.abs(ph.rgb.astype(int) - astronaut).mean() < 6  # upright again
+    assert detector.detect(ph, min_eye_px=40).eye_px > 35
+
+
+def test_unsupported_mode_refused(tmp_path):
+    p = tmp_path / "f.tif"
+    Image.fromarray(np.zeros((32, 32, 3), np.float32)[..., 0] + np.nan, mode="F").save(p)
+    with pytest.raises(ReconstructError, match="NaN"):
+        load_photo(p)
