@@ -20,6 +20,21 @@ face descriptors (the torch port :mod:`mi_lego.encoders.dlib_resnet`) of ``M_T^s
 ``M_S^samp`` in one front view at ``id_res`` px: a differentiable identity term next to the
 embedded encoder's (measured in ``docs/encoders.md``; off by default).
 
+Optional, not in LeGO (project issue 16), all off by default: ``w_transfer > 0`` adds
+``w_transfer L_transfer`` so that D_T carries the style to faces it was not fitted on:
+
+- ``transfer_loss = "energy" | "solve" | "offset"`` (:class:`mi_lego.losses.TransferLoss`): the
+  exemplar's deformation ``M_S -> M_T`` transferred onto every sampled ``M_S^samp`` (Deformation
+  Transfer's energy, its solved face as an L2 target, or the naive offset), on ``D_T(z_samp)``;
+- ``transfer_loss = "linear"`` (:class:`mi_lego.losses.LinearTransfer`): the offset target in exact
+  expectation over the sampler, for a D_S linear in ``z``: only the SIREN trunk is trained and the
+  output layers are re-solved by least squares after every step. With ``extra_width > 0``
+  (:func:`widen_net`) and ``extra_only = true`` the old trunk is frozen and D_T(z) - D_S(z) is one
+  field for every identity and expression (``configs/finetune_geometric.toml``).
+
+``skip_renders = true`` drops the renders and embeddings altogether (geometric-only fine-tunes).
+Measured on the quick Table 1 benchmark in ``runs/issue16_notes.md``.
+
 Outputs in ``out``: ``config.resolved.toml``, ``log.jsonl`` (every loss term per iteration),
 ``losses.png`` (curves), ``sheet_XXXXX.png`` (contact sheets), ``checkpoint.pt`` (atomic,
 weights + optimizer + RNG, for ``resume``), ``D_T.pt`` (final weights + style meta),
@@ -89,6 +104,28 @@ class FinetuneConfig:
     num_threads: int = 1                   # torch threads (0: leave); shared CPUs
     render_threads: int = 0                # Dr.Jit threads (0: leave)
     progress: bool = True
+    # -- geometric style transfer over sampled identities (issue 16; off by default) --------------
+    w_transfer: float = 0.0                # > 0: add L_transfer (mi_lego.losses.TransferLoss / LinearTransfer)
+    transfer_loss: str = "energy"          # energy: S&P's DT energy + offset pull (dimensionless) |
+                                           # solve: MSE to its exact minimiser (one sparse solve per sample) |
+                                           # offset: MSE of D_T(z) - D_S(z) to M_T - M_S (normalised units^2) |
+                                           # linear: that offset MSE in exact expectation over the sampler, for a
+                                           # D_S linear in z (mi_lego.losses.LinearTransfer): trains the SIREN trunk
+                                           # only, output layers re-solved by least squares every step
+    transfer_mu: float = 0.1               # pull of every vertex toward D_S(z) + (M_T - M_S), relative to the
+                                           # DT energy (0.1: best measured mix; large: the offset itself)
+    transfer_anchor: float = 0.0           # extra pull of the vertices M_T == M_S toward D_S(z) (large, mu = 0:
+                                           # DT with hard anchors where the style moves nothing)
+    transfer_samples: int = 20000          # linear: latent draws of the sampler for its mean / covariance
+    transfer_style_weight: float = 1.0     # linear: weight of the style field against the (covariance-weighted)
+                                           # morph fields that the trunk must keep spanning (1: the exact expectation)
+    extra_width: int = 0                   # > 0: D_T = D_S widened by this many SIREN neurons per layer (widen_net:
+                                           # same outputs at start; the old features stay readable, so the style
+                                           # does not have to displace the morph basis)
+    extra_only: bool = False               # with extra_width: the old SIREN neurons get no updates (D_S's trunk features
+                                           # stay exact; under transfer_loss = "linear", which also fixes FiLM and re-solves
+                                           # the read-outs, D_T(z) - D_S(z) is then one field for every z)
+    skip_renders: bool = False             # true: no renders / embeddings (needs w_clip = w_in = w_across = w_id = 0)
 
     def validate(self) -> None:
         if self.style_loss not in ("pseudo", "direct", "none"):
@@ -101,11 +138,28 @@ class FinetuneConfig:
             raise ConfigError("iterations >= 0, batch_size >= 1, res >= 8 and spp >= 1 are required")
         if self.w_id < 0 or (self.w_id > 0 and self.id_res < 96):
             raise ConfigError("w_id must be >= 0, and id_res >= 96 when it is used (dlib finds no smaller faces)")
+        if self.w_transfer < 0:
+            raise ConfigError(f"w_transfer must be >= 0, got {self.w_transfer}")
+        if self.transfer_loss not in L.TRANSFER_KINDS:
+            raise ConfigError(f"transfer_loss must be one of {', '.join(L.TRANSFER_KINDS)}, got {self.transfer_loss!r}")
+        if self.transfer_mu < 0 or self.transfer_anchor < 0 or (
+                self.w_transfer > 0 and self.transfer_loss in ("energy", "solve")
+                and not self.transfer_mu + self.transfer_anchor > 0):
+            raise ConfigError("transfer_mu and transfer_anchor must be >= 0, and transfer_mu + transfer_anchor > 0 "
+                              "for the energy / solve transfer losses (the DT energy has a translation null space)")
+        if not self.transfer_style_weight > 0:
+            raise ConfigError(f"transfer_style_weight must be > 0, got {self.transfer_style_weight}")
+        if self.extra_width < 0 or (self.extra_only and self.extra_width == 0):
+            raise ConfigError(f"extra_width must be >= 0 (and > 0 with extra_only), got {self.extra_width}")
+        if self.transfer_loss == "linear" and self.transfer_samples < 2:
+            raise ConfigError("transfer_samples must be >= 2 for transfer_loss = 'linear'")
+        if self.skip_renders and max(self.w_clip, self.w_in, self.w_across, self.w_id) > 0:
+            raise ConfigError("skip_renders = true needs w_clip = w_in = w_across = w_id = 0 (those terms render)")
 
     @property
     def weights(self) -> dict[str, float]:
         return {"vert": self.w_vert, "clip": self.w_clip, "in": self.w_in, "across": self.w_across,
-                "style": self.w_style, "id": self.w_id}
+                "style": self.w_style, "id": self.w_id, "transfer": self.w_transfer}
 
 
 def resolve_ds_path(path: str | Path) -> Path:
@@ -133,6 +187,70 @@ def make_dt(ds: torch.nn.Module, trainable: str = "deform") -> tuple[torch.nn.Mo
     for name, p in dt.named_parameters():
         p.requires_grad_(trainable == "all" or name.startswith("deform."))
     return dt, [p for p in dt.parameters() if p.requires_grad]
+
+
+def widen_net(ds: torch.nn.Module, extra: int, seed: int = 0) -> torch.nn.Module:
+    """A copy of D_S whose SIREN has ``extra`` more neurons per layer and the same outputs.
+
+    The old neurons keep their weights and read no new neuron (those weights are zero at the
+    start), so the old trunk features ``h(x)`` are unchanged; the new neurons get the SIREN
+    initialisation (seed ``seed``) and are read by nothing yet (zero output / hypernetwork /
+    FiLM rows). ``film`` and ``film_out`` conditionings only. Returns the new network (train mode)."""
+    import dataclasses
+
+    from ..nets import SurfaceDeformationNet
+
+    old = ds.deform
+    if old.conditioning not in ("film", "film_out"):
+        raise ConfigError(f"extra_width needs a FiLM-conditioned D_S, not {old.conditioning!r}")
+    W0, W1, n_l = old.width, old.width + int(extra), len(old.layers)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        dt = SurfaceDeformationNet(dataclasses.replace(ds.config, width=W1))
+    dt.shape_map.load_state_dict(ds.shape_map.state_dict())
+    dt.exp_map.load_state_dict(ds.exp_map.state_dict())
+    new = dt.deform
+    with torch.no_grad():
+        for i, (a, b) in enumerate(zip(old.layers, new.layers)):
+            if i == 0:
+                b.weight[:W0] = a.weight
+            else:
+                b.weight[:W0, :W0] = a.weight
+                b.weight[:W0, W0:] = 0
+            b.bias[:W0] = a.bias
+        new.out.weight.zero_()
+        new.out.weight[:, :W0] = old.out.weight
+        new.out.bias.copy_(old.out.bias)
+        if old.out_hyper is not None:
+            rows = torch.cat([c * W1 + torch.arange(W0) for c in range(3)] + [3 * W1 + torch.arange(3)])
+            for name in ("weight", "bias"):
+                t = getattr(new.out_hyper, name)
+                t.zero_()
+                t[rows] = getattr(old.out_hyper, name)
+        fa = old.film[-1] if isinstance(old.film, torch.nn.Sequential) else old.film
+        fb = new.film[-1] if isinstance(new.film, torch.nn.Sequential) else new.film
+        if isinstance(old.film, torch.nn.Sequential):
+            for la, lb in zip(old.film[:-1], new.film[:-1]):
+                lb.load_state_dict(la.state_dict())
+        rows = torch.cat([k * 2 * W1 + j * W1 + torch.arange(W0) for k in range(n_l) for j in range(2)])
+        for name in ("weight", "bias"):
+            t = getattr(fb, name)
+            t.zero_()
+            t[rows] = getattr(fa, name)
+    return dt.train()
+
+
+def _freeze_old_neurons(dt: torch.nn.Module, width: int) -> None:
+    """Zero the gradients of the first ``width`` neurons of every SIREN layer of ``dt`` (weights and
+    bias rows), so that Adam leaves them (and D_S's trunk features) exactly as they are."""
+    def mask(g: torch.Tensor) -> torch.Tensor:
+        g = g.clone()
+        g[:width] = 0
+        return g
+
+    for layer in dt.deform.layers:
+        layer.weight.register_hook(mask)
+        layer.bias.register_hook(mask)
 
 
 def fit_reference(ds, points: torch.Tensor, ms: torch.Tensor, identity: torch.Tensor, expression: torch.Tensor,
@@ -268,7 +386,7 @@ def plot_losses(log_path: Path, out_png: Path) -> None:
     rows = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
     if not rows:
         return
-    keys = [k for k in ("total", "vert", "clip", "in", "across", "style", "id") if k in rows[0]]
+    keys = [k for k in ("total", "vert", "clip", "in", "across", "style", "id", "transfer") if k in rows[0]]
     fig, axes = plt.subplots(1, len(keys), figsize=(3 * len(keys), 2.6), squeeze=False)
     steps = [r["step"] for r in rows]
     for ax, k in zip(axes[0], keys):
@@ -336,7 +454,10 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         ds_path = resolve_ds_path(cfg.ds)
         ds, _ = load_checkpoint(ds_path)
     ds.eval()
-    encoder = encoder if encoder is not None else get_encoder(cfg.encoder)
+    if encoder is None and not cfg.skip_renders:
+        encoder = get_encoder(cfg.encoder)
+    enc_name = encoder.name if encoder is not None else cfg.encoder
+    enc_fp = encoder.fingerprint if encoder is not None else None
     ex = exemplar if exemplar is not None else ensure_style(cfg.style)
     if ex.mt is None:
         raise ConfigError(f"style {cfg.style}: M_T is missing")
@@ -354,19 +475,41 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         z_ref = ds.latent(ident_ref, expr_ref)
         ds_ref = ds.deform_points(points, z_ref)[0]
     dt, params = make_dt(ds, cfg.trainable)
+    if cfg.extra_width > 0:
+        dt = widen_net(ds, cfg.extra_width, seed=cfg.seed)
+        for name, p in dt.named_parameters():
+            p.requires_grad_(cfg.trainable == "all" or name.startswith("deform."))
+        params = [p for p in dt.parameters() if p.requires_grad]
+    linear = None
+    if cfg.w_transfer > 0 and cfg.transfer_loss == "linear":
+        try:
+            linear = L.LinearTransfer(ds, points, ms, mt, _latent_samples(ds, model, cfg), cfg.transfer_style_weight)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        for name, p in dt.named_parameters():  # the trunk only: FiLM stays off, the read-outs are least squares
+            p.requires_grad_(name.startswith("deform.layers."))
+        params = [p for p in dt.parameters() if p.requires_grad]
+        linear.write(dt.deform)
+    if cfg.extra_only:
+        _freeze_old_neurons(dt, ds.deform.width)
     opt = torch.optim.Adam(params, lr=cfg.lr)
     rig = REPO / "scenes" / "single_front.xml" if cfg.single_view else Path(cfg.rig)
     if not rig.is_absolute() and not rig.is_file():
         rig = REPO / rig
-    renderer = Renderer(rig, faces, res=cfg.res, spp=cfg.spp, sppc=cfg.spp_grad, sppp=cfg.spp_grad_visibility,
-                        groups=model.vertex_groups,
-                        threads=cfg.render_threads or None)
-    embed = _Embedder(renderer, encoder, cfg.embedding_norm)
-    smoother = GradientSmoother(faces, model.n_verts, cfg.grad_smoothing) if cfg.grad_smoothing > 0 else None
+    renderer = embed = smoother = None
+    if not cfg.skip_renders:
+        renderer = Renderer(rig, faces, res=cfg.res, spp=cfg.spp, sppc=cfg.spp_grad, sppp=cfg.spp_grad_visibility,
+                            groups=model.vertex_groups,
+                            threads=cfg.render_threads or None)
+        embed = _Embedder(renderer, encoder, cfg.embedding_norm)
+        smoother = GradientSmoother(faces, model.n_verts, cfg.grad_smoothing) if cfg.grad_smoothing > 0 else None
     id_term = _IdentityTerm(faces, model, cfg, ms) if cfg.w_id > 0 else None
-    with torch.no_grad():
-        e_fixed = embed(torch.stack([ms, mt]), seed=cfg.seed, jitter_seed=None)
-    e_s, e_t = e_fixed[0:1], e_fixed[1:2]
+    transfer = (L.TransferLoss(ms, mt, faces, cfg.transfer_loss, cfg.transfer_mu, cfg.transfer_anchor)
+                if cfg.w_transfer > 0 and linear is None else None)
+    if embed is not None:
+        with torch.no_grad():
+            e_fixed = embed(torch.stack([ms, mt]), seed=cfg.seed, jitter_seed=None)
+        e_s, e_t = e_fixed[0:1], e_fixed[1:2]
 
     if ck is not None:
         with checkpoint_content(ck_path, RESUME_HINT):
@@ -380,8 +523,8 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
     elif log_path.is_file():
         log_path.unlink()
     write_resolved(cfg, out, seeds={"seed": cfg.seed},
-                   extra={"ds": str(ds_path) if ds_path else "<in memory>", "encoder": encoder.name,
-                          "encoder_weights": encoder.fingerprint, "style": ex.name, "renderer": repr(renderer),
+                   extra={"ds": str(ds_path) if ds_path else "<in memory>", "encoder": enc_name,
+                          "encoder_weights": enc_fp, "style": ex.name, "renderer": repr(renderer),
                           "ref_fit_mse": ref_mse})
     # held-out identities for the contact sheets (fixed, not trained on)
     sheet_ids = model.sample_identity(3, seed=10_000 + cfg.seed, sigma=cfg.identity_sigma)
@@ -406,23 +549,30 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
             z_samp = ds.latent(ident, expr)
             ms_samp = ds.deform_points(points, z_samp)
         mt_star = dt.deform_points(points, z_ref)          # (1, V, 3)
-        mt_samp = dt.deform_points(points, z_samp)         # (B, V, 3)
+        # (geometric-only runs skip D_T(z_samp) when no term reads it; the default computes it)
+        need_samp = embed is not None or transfer is not None or cfg.style_loss == "direct"
+        mt_samp = dt.deform_points(points, z_samp) if need_samp else None  # (B, V, 3)
         terms = {"vert": L.l_vert(mt_star, mt)}
-        to_render = torch.cat([mt_star, mt_samp])
-        if smoother is not None:
-            to_render = smoother(to_render)
-        emb = embed(to_render, seed=rseed, jitter_seed=jit)
-        e_star, e_t_samp = emb[:1], emb[1:]
-        with torch.no_grad():
-            e_s_samp = embed(ms_samp, seed=rseed, jitter_seed=jit)
-            if cfg.jitter:
-                ef = embed(torch.stack([ms, mt]), seed=rseed, jitter_seed=jit)
-                e_s, e_t = ef[0:1], ef[1:2]
-        terms["clip"] = L.l_clip(e_star, e_t)
-        terms["in"] = L.l_in(e_s_samp, e_s, e_t_samp, e_t, cfg.embedding_loss)
-        terms["across"] = L.l_across(e_t, e_s, e_t_samp, e_s_samp, cfg.embedding_loss)
-        if id_term is not None:
-            terms["id"] = id_term(ms_samp, to_render[1:], rseed)
+        if embed is not None:
+            to_render = torch.cat([mt_star, mt_samp])
+            if smoother is not None:
+                to_render = smoother(to_render)
+            emb = embed(to_render, seed=rseed, jitter_seed=jit)
+            e_star, e_t_samp = emb[:1], emb[1:]
+            with torch.no_grad():
+                e_s_samp = embed(ms_samp, seed=rseed, jitter_seed=jit)
+                if cfg.jitter:
+                    ef = embed(torch.stack([ms, mt]), seed=rseed, jitter_seed=jit)
+                    e_s, e_t = ef[0:1], ef[1:2]
+            terms["clip"] = L.l_clip(e_star, e_t)
+            terms["in"] = L.l_in(e_s_samp, e_s, e_t_samp, e_t, cfg.embedding_loss)
+            terms["across"] = L.l_across(e_t, e_s, e_t_samp, e_s_samp, cfg.embedding_loss)
+            if id_term is not None:
+                terms["id"] = id_term(ms_samp, to_render[1:], rseed)
+        if transfer is not None:
+            terms["transfer"] = transfer(mt_samp, ms_samp)
+        if linear is not None:
+            terms["transfer"] = linear(dt.deform)
         if cfg.style_loss != "none":
             z_sty = L.style_latent(z_samp, z_ref, zs, cfg.style_loss)
             v_sty = mt_samp if cfg.style_loss == "direct" else dt.deform_points(points, z_sty)
@@ -431,6 +581,8 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if linear is not None:
+            linear.write(dt.deform)
         t_iter.append(time.perf_counter() - ts)
         terms_f = {k: float(v.detach()) for k, v in terms.items()}
         row = {"step": step, "total": float(loss.detach()), **terms_f, "s_per_it": t_iter[-1],
@@ -456,8 +608,8 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
         mt_star = dt.deform_points(points, z_ref)[0]
     style_meta = {"style": ex.name, "exemplar": str(ex.path) if ex.path else None, "region": ex.region,
                   "identity_ref": ident_ref[0].tolist(), "expression_ref": expr_ref[0].tolist(),
-                  "ds": str(ds_path) if ds_path else None, "encoder": encoder.name,
-                  "encoder_weights": encoder.fingerprint, "iterations": cfg.iterations,
+                  "ds": str(ds_path) if ds_path else None, "encoder": enc_name,
+                  "encoder_weights": enc_fp, "iterations": cfg.iterations,
                   "config": to_dict(cfg)}
     save_checkpoint(out / "D_T.pt", dt, step=cfg.iterations, meta=style_meta)
     if cfg.iterations > 0 or not (out / "losses.png").exists():
@@ -473,11 +625,26 @@ def finetune(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=N
                "vert_rmse_ds": float((ds_ref - mt).pow(2).mean().sqrt()),     # before fine-tuning, vs M_T
 
                "vert_rmse_dt": float((mt_star - mt).pow(2).mean().sqrt()),     # after, vs M_T
-               "renderer": repr(renderer), "encoder": encoder.name, "encoder_weights": encoder.fingerprint}
+               "renderer": repr(renderer), "encoder": enc_name, "encoder_weights": enc_fp}
     if id_term is not None:
         metrics["id_alignment_fallbacks"] = id_term.fallbacks
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     return metrics
+
+
+def _latent_samples(ds, model, cfg: FinetuneConfig) -> torch.Tensor:
+    """``cfg.transfer_samples`` latents of the fine-tune's sampler (identity ~ N(0, sigma^2), sparse
+    expressions), from their own generator (the training draws are unchanged): float32 (N, Z)."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 977)
+    out = []
+    with torch.no_grad():
+        for i in range(0, cfg.transfer_samples, 1000):
+            n = min(1000, cfg.transfer_samples - i)
+            ident = torch.randn(n, model.n_identity, generator=g) * cfg.identity_sigma
+            expr = model.sample_expression(n, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)),
+                                           p_active=cfg.expression_p_active)
+            out.append(ds.latent(ident, expr))
+    return torch.cat(out)
 
 
 def _sheet(path, ds, dt, points, faces, ms, mt, z_ref, ids, cfg) -> None:
