@@ -17,7 +17,8 @@ import numpy as np
 GROUP_TITLES = {"original": "original", "loop": "Loop-1", "simplified": "simplified 1/4",
                 "other": "other (isotropic, points)", "all": "all forms"}
 METHOD_TITLES = {"lego": "LeGO (full)", "lego_no-style": "LeGO, no L_style", "lego_direct-style": "LeGO, direct L_style",
-                 "lego_single-view": "LeGO, single view", "dt": "Deformation Transfer",
+                 "lego_single-view": "LeGO, single view", "lego_geometric": "LeGO, geometric terms only (candidate)",
+                 "dt": "Deformation Transfer",
                  "offset_encoded": "offset on encoded face", "offset_true": "offset, true correspondence (oracle)",
                  "span": "face-model span"}
 

@@ -7,6 +7,8 @@ Rows (:data:`METHODS`), each turning a target (any input form) into a stylized f
 
 - ``lego``: ``D_T(c)`` with ``c`` MAGE's encoding of the target, against ``D_S(c)``;
 - ``lego_no-style`` / ``lego_direct-style`` / ``lego_single-view``: the paper's ablations;
+- ``lego_geometric``: D_T fine-tuned on geometric terms only (:data:`GEOMETRIC_CONFIG`, no
+  renders), the method issue's candidate;
 - ``dt``: Deformation Transfer of ``M_S -> M_T`` onto the target mesh itself
   (:mod:`mi_lego.eval.deformation_transfer`; correspondence: the topology's own for the
   original form, else MAGE's encoded face; meshes only), against the input;
@@ -36,9 +38,11 @@ from ..io import atomic_path, atomic_write_text
 from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
 
 REPO = Path(__file__).resolve().parents[2]
-LEGO_VARIANTS = ("none", "no-style", "direct-style", "single-view")
-METHODS = ("lego", "lego_no-style", "lego_direct-style", "lego_single-view", "dt", "offset_encoded",
-           "offset_true", "span")
+LEGO_VARIANTS = ("none", "no-style", "direct-style", "single-view", "geometric")
+#: The issue-16 candidate: D_T from geometric terms only (no renders), its config file.
+GEOMETRIC_CONFIG = REPO / "configs" / "finetune_geometric.toml"
+METHODS = ("lego", "lego_no-style", "lego_direct-style", "lego_single-view", "lego_geometric", "dt",
+           "offset_encoded", "offset_true", "span")
 #: w_style of the shipped styles (mi_lego/assets/styles/README.md); new styles take 0.0015.
 STYLE_WEIGHT = {"big_cranium": 0.0005, "caricature": 0.001, "short_nose": 0.00025}
 FINETUNE_OVERRIDES = {"iterations": 100, "lr": 1e-5, "w_vert": 20000.0, "embedding_loss": "direction",
@@ -205,7 +209,12 @@ def task_gt(cfg: dict, out: Path, deps: dict) -> None:
 
 
 def finetune_config(style: str, variant: str) -> dict:
-    """The fine-tune settings of a Table 1 D_T (the shipped styles' recipe + the ablation)."""
+    """The fine-tune settings of a Table 1 D_T: the shipped styles' recipe + the ablation, or
+    (``geometric``) :data:`GEOMETRIC_CONFIG`."""
+    if variant == "geometric":
+        import tomllib
+
+        return {**tomllib.loads(GEOMETRIC_CONFIG.read_text()), "style": style, "progress": False}
     return {"style": style, **FINETUNE_OVERRIDES, "w_style": STYLE_WEIGHT.get(style, 0.0015), **ABLATION[variant]}
 
 
@@ -439,6 +448,11 @@ def task_identity(cfg: dict, out: Path, deps: dict) -> None:
 
 
 # -- the task graph ------------------------------------------------------------------------------
+#: Rows without identity / encoder scores (their renders cost more than the row itself; this
+#: session's measurement of the candidate did not include them).
+IDENTITY_SKIP = ("lego_geometric",)
+
+
 def _sha256(path: Path) -> str:
     """Content hash of a file ("" when missing): part of a task's config, so its rows follow the file."""
     import hashlib
@@ -494,11 +508,10 @@ def build_tasks(cfg: Table1Config, out: Path):
         if (cfg.dlib or cfg.encoder_scores) and "original" in cfg.forms:
             deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
             mtasks = {t.key.rpartition(".")[2]: t for t in tasks if t.key.startswith(f"method.{style}.")}
-            have = [m for m in cfg.methods if m in mtasks]
-            shas = {m: mtasks[m].config.get("run_sha256", "") for m in have}  # rows change -> rerun
+            have = [m for m in cfg.methods if m in mtasks and m not in IDENTITY_SKIP]
             deps += [f"method.{style}.{m}" for m in have]
             tasks.append(Task(f"identity.{style}", fn + "task_identity",
-                              {"style": style, "faces": faces, "methods": have, "run_sha256": shas, "dlib": cfg.dlib,
+                              {"style": style, "faces": faces, "methods": have, "dlib": cfg.dlib,
                                "encoder_scores": cfg.encoder_scores, "encoder": cfg.encoder, "clip": cfg.clip,
                                "res": cfg.res},
                               (f"identity/{style}.json",), tuple(deps)))
@@ -596,7 +609,7 @@ def _expression_summary(e: dict) -> dict:
 
 
 # -- the whole job -------------------------------------------------------------------------------
-FIGURE_METHODS = ("lego", "dt", "offset_encoded", "span")
+FIGURE_METHODS = ("lego", "lego_geometric", "dt", "offset_encoded", "span")
 
 
 def _uncached(cfg: Table1Config, ft_dir: Path) -> list[str]:
