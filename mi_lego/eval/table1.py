@@ -38,7 +38,6 @@ from ..io import atomic_path, atomic_write_text
 from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
 
 REPO = Path(__file__).resolve().parents[2]
-LEGO_VARIANTS = ("none", "no-style", "direct-style", "single-view", "geometric")
 #: The issue-16 candidate: D_T from geometric terms only (no renders), its config file.
 GEOMETRIC_CONFIG = REPO / "configs" / "finetune_geometric.toml"
 METHODS = ("lego", "lego_no-style", "lego_direct-style", "lego_single-view", "lego_geometric", "dt",

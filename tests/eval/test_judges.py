@@ -81,7 +81,6 @@ def test_moved_mask_and_spearman():
 
 def test_expression_ratios_of_a_net_against_itself_and_a_damped_copy(model):
     """D_S against itself is exactly 1; a net whose expression code is halved damps every shape."""
-    from mi_lego.train.finetune import make_dt
     from mi_lego.eval.table1 import _ds
 
     ds = _ds()
@@ -106,4 +105,3 @@ def test_expression_ratios_of_a_net_against_itself_and_a_damped_copy(model):
     assert (damped[moving] < 0.9).all() and (damped[moving] > 0.2).all()
     gaps = judges.lip_gaps(ds, ids, model.neutral, model)
     assert gaps[0] < gaps[1] < gaps[2]
-    assert make_dt  # the D_T constructor the fine-tune uses is importable next to the judges

@@ -79,9 +79,7 @@ def test_a_failed_encoding_loses_that_target_only(tmp_path, monkeypatch):
     cfg = tiny()
     cfg.methods = ["offset_encoded"]
     cfg.forms = ["original"]
-    real = T.fit_coefficients if hasattr(T, "fit_coefficients") else None
-    assert real is None
-    import mi_lego.stylize as S
+    import mi_lego.stylize as S  # task_encode imports fit_coefficients from here at call time
 
     calls = {"n": 0}
     orig = S.fit_coefficients
