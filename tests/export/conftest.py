@@ -9,17 +9,13 @@ import shutil
 import numpy as np
 import pytest
 
-os.environ.setdefault("MI_LEGO_DATA", "/work/shared/ict_facekit")
 
 
 @pytest.fixture(scope="session")
 def model():
-    from mi_lego.face import FaceModel
+    from tests.conftest import face_model  # the session's one head model (tests/conftest.py sets the data)
 
-    try:
-        return FaceModel("head")
-    except Exception as e:  # no data on this machine
-        pytest.skip(f"ICT-FaceKit data not available: {e}")
+    return face_model("head")
 
 
 @pytest.fixture(scope="session")
