@@ -4,6 +4,15 @@
 dataclass from its defaults, the file, then the overrides (dotted keys for nested
 dataclasses), in that order, and refuses unknown keys so a typo never goes unnoticed.
 ``write_resolved`` records the result next to an output, with seeds, versions and machine.
+
+Paths in a config file are relative to that file: a field declared with ``metadata=PATH``
+whose relative value names something next to the file becomes that absolute path (so a
+shipped config in package data finds the rigs shipped with it, and a user's config the files
+beside it, from any working directory). A value that names nothing there is kept as written:
+a shipped item's name (a style, a rig, ``ds_ict_head``) or a path relative to the working
+directory. Overrides (``--set``, flags) are never rewritten: they are relative to the shell's
+folder, as typed. A config path that does not exist names a shipped config
+(:func:`mi_lego.resources.config_file`: ``configs/finetune.toml`` works from any folder).
 """
 
 from __future__ import annotations
@@ -19,6 +28,8 @@ from .errors import MiLegoError
 from .io import atomic_write_text, machine_info, package_versions
 
 T = TypeVar("T")
+#: ``dataclasses.field(metadata=PATH)``: a file or folder, resolved against the config file's folder.
+PATH = {"path": True}
 
 
 class ConfigError(MiLegoError, ValueError):
@@ -95,12 +106,14 @@ def _set_dotted(d: dict, key: str, value) -> None:
 def load_config(cls: type[T], path: str | os.PathLike | None = None,
                 overrides: Mapping[str, Any] | None = None) -> T:
     """Defaults of ``cls`` <- TOML file ``path`` <- ``overrides`` (dotted keys; None values skipped)."""
+    from .resources import config_file
+
     values = to_dict(cls())
     where = cls.__name__
     if path is not None:
-        p = Path(path)
+        p = config_file(path)
         try:
-            file_values = tomllib.loads(p.read_text())
+            file_values = _relative_to(cls, tomllib.loads(p.read_text()), p.resolve().parent)
         except FileNotFoundError:
             raise ConfigError(f"config file {p} not found") from None
         except tomllib.TOMLDecodeError as e:
@@ -111,6 +124,20 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None,
         if v is not None:
             _set_dotted(values, k, v)
     return _build(cls, values, where)
+
+
+def _relative_to(cls, values: dict, folder: Path) -> dict:
+    """``values`` (a config file's table for ``cls``) with every :data:`PATH` field that names
+    something in ``folder`` made absolute (see the module docstring); nested tables too."""
+    hints = typing.get_type_hints(cls)
+    out = dict(values)
+    for f in dataclasses.fields(cls):
+        v = out.get(f.name)
+        if dataclasses.is_dataclass(hints[f.name]) and isinstance(v, Mapping):
+            out[f.name] = _relative_to(hints[f.name], dict(v), folder)
+        elif f.metadata.get("path") and isinstance(v, str) and v and not Path(v).is_absolute() and (folder / v).exists():
+            out[f.name] = str((folder / v).resolve())
+    return out
 
 
 def _merge(base: dict, new: Mapping) -> None:

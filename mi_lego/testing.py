@@ -30,6 +30,37 @@ SIGNIFICANCE = 0.01
 PIXEL_SUCCESS_RATE = 0.9975
 
 
+def icosphere(level: int = 3, radius: float = 0.3, center=(0.0, 0.09, 0.25)):
+    """Icosphere verts float32 (V, 3), faces int64 (F, 3), counter-clockwise from outside: 12 vertices
+    subdivided ``level`` times (level 3: 642), radius and centre in normalised units (the default sits
+    at the rigs' level-0 target). The sphere of the render references (``tests/render/refs``)."""
+    t = (1 + 5 ** 0.5) / 2
+    v = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t),
+         (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+         (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11),
+         (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    verts = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in v]
+    for _ in range(level):
+        cache: dict = {}
+        nf = []
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        for a, b, c in f:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            nf += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        f = nf
+    vv = np.array(verts) * radius + np.array(center)
+    return vv.astype(np.float32), np.array(f, dtype=np.int64)
+
+
 def failure_dir() -> Path:
     """Where failing render checks write their images (created on demand)."""
     return Path(os.environ.get("MI_LEGO_RENDER_FAILURES", "tests/_render_failures"))

@@ -55,7 +55,7 @@ def bench_model(name, model, verts, faces, repeat, cache_dir) -> dict:
 
 
 def main(argv=None) -> int:
-    from mi_lego.encode import DEFAULT_CHECKPOINT, MAGE, MageConfig, load_mage
+    from mi_lego.mage import DEFAULT_CHECKPOINT, MAGE, MageConfig, load_mage
     from mi_lego.face import FaceModel
     from mi_lego.io import atomic_write_text, machine_info
 
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     if Path(args.model).is_file():
         m = load_mage(args.model)
         if m.config.output == "coefficients" and not m.config.has_mapping:
-            from mi_lego.encode.train import load_base
+            from mi_lego.mage.train import load_base
 
             m.attach_mapping(load_base(args.base)[0])
         models.append((f"trained ({Path(args.model).name})", m))

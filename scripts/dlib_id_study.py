@@ -5,7 +5,7 @@
 
 For each weight, the style is fine-tuned with its shipped config (``mi_lego/assets/styles/
 <style>/config.resolved.toml``) plus ``w_id`` (``L_id``: dlib descriptors of D_T(z) vs D_S(z),
-torch port ``mi_lego.encoders.dlib_resnet``), into ``runs/id_study/<style>_w<W>``, then scored
+torch port ``mi_lego.image_encoders.dlib_resnet``), into ``runs/id_study/<style>_w<W>``, then scored
 by ``scripts/lego_quality.py`` (SP / IP with the embedded encoder, ID[dlib], 10 held-out
 identities, seed 5000). Finished runs and scores found there are reused when the run was
 fine-tuned with the same config and the shipped embedded encoder's weights.
@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 from mi_lego.config import from_dict  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
-from mi_lego.train.finetune import FinetuneConfig, finetune  # noqa: E402
+from mi_lego.lego.finetune import FinetuneConfig, finetune  # noqa: E402
 
 
 def main() -> int:
@@ -37,7 +37,7 @@ def main() -> int:
     t0 = time.time()
     runs = Path(a.runs)
     shipped = tomllib.loads((REPO / "mi_lego" / "assets" / "styles" / a.style / "config.resolved.toml").read_text())
-    from mi_lego.encoders import get_encoder
+    from mi_lego.image_encoders import get_encoder
 
     weights = get_encoder("embedded").fingerprint  # reuse only runs fine-tuned with the shipped encoder
     rows, trained = {}, 0

@@ -5,9 +5,9 @@
 
 Validation check 3 (nose edit >= 3x the light-jitter distance) is the one the v2 encoder
 missed. Each variant trains with ``configs/render_encoder_v2.toml`` plus its overrides and
-the light / edit-pair / view terms of ``mi_lego.encoders.training.encoder_loss``, either from
+the light / edit-pair / view terms of ``mi_lego.image_encoders.training.encoder_loss``, either from
 a random init (about 50 min) or on from other weights (v2, the encoder shipped before v3, or
-an earlier variant), then runs the four checks of ``mi_lego.encoders.validation`` on the same
+an earlier variant), then runs the four checks of ``mi_lego.image_encoders.validation`` on the same
 held-out set as ``scripts/validate_encoders.py``. A variant already trained with the same
 recipe from the same start weights (``runs/encoder_light/<name>/config.json``, ``train.json``)
 is not trained again; the checks are always recomputed.
@@ -26,9 +26,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from mi_lego.config import from_dict, load_config, to_dict  # noqa: E402
-from mi_lego.encoders import get_encoder  # noqa: E402
-from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
-from mi_lego.encoders.validation import BARS, _normed, embed_fn, make_validation_set, passes, run_checks  # noqa: E402,E501
+from mi_lego.image_encoders import get_encoder  # noqa: E402
+from mi_lego.image_encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
+from mi_lego.image_encoders.validation import BARS, _normed, embed_fn, make_validation_set, passes, run_checks  # noqa: E402,E501
 from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 

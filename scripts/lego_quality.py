@@ -94,11 +94,11 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    from mi_lego.encoders import get_encoder
+    from mi_lego.image_encoders import get_encoder
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
-    from mi_lego.styles import ensure_style, list_styles
-    from mi_lego.stylize import expression_sweep, load_style, mouth_opening, stylize
+    from mi_lego.lego.exemplars import ensure_style, list_styles
+    from mi_lego.lego.stylize import expression_sweep, load_style, mouth_opening, stylize
 
     face = FaceModel("head")
     runs = Path(args.runs)

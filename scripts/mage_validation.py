@@ -9,7 +9,7 @@ For each held-out face (coefficients never drawn in training) and each input kin
     (every kind is built from the neutral template, so correspondence always exists);
   * ``chamfer``: mean symmetric Chamfer distance between D_S's head (the neutral head
     deformed) and the target surface (one-sided target -> head for the partial mask);
-- the same for the optimisation fallback (:func:`mi_lego.encode.fit.fit_latent`) with its
+- the same for the optimisation fallback (:func:`mi_lego.mage.latent_fit.fit_latent`) with its
   run time, on the first ``--fit-faces`` faces;
 - the D_S floor: the same errors with the true latent ``[M_shape(beta); M_exp(psi)]``;
 - spread: outputs (D_S's head, or D_T's with ``--style``) from every input kind of the same
@@ -45,7 +45,7 @@ VAL_TAG = 0x51DE
 
 def build_target(kind, face, posed: np.ndarray, seed: int):
     """(template points on the neutral (N, 3), target verts (N, 3), target faces | None)."""
-    from mi_lego.encode.train import carry_to_posed
+    from mi_lego.mage.train import carry_to_posed
     from mi_lego.mesh import interpolate_barycentric, loop_subdivide, mask_crop, sample_surface, simplify
     from scipy.spatial import cKDTree
 
@@ -106,10 +106,11 @@ def errors(net, z, tv, target, tf, head_pts, head_faces, tgt_samples, partial) -
 
 
 def main(argv=None) -> int:
-    from mi_lego.encode import DEFAULT_CHECKPOINT, load_mage, rotation_matrix
-    from mi_lego.encode.align import Similarity, unit_candidates
-    from mi_lego.encode.fit import fit_latent
-    from mi_lego.encode.train import load_base
+    from mi_lego.mage import DEFAULT_CHECKPOINT, load_mage
+    from mi_lego.mesh.registration import axis_rotation as rotation_matrix
+    from mi_lego.mage.align import Similarity, unit_candidates
+    from mi_lego.mage.latent_fit import fit_latent
+    from mi_lego.mage.train import load_base
     from mi_lego.face import FaceModel
     from mi_lego.io import atomic_write_text
     from mi_lego.train.ds_eval import heldout_coefficients

@@ -6,8 +6,8 @@ fine-tunes into ``RUNS/<style>`` and, when done, the shipped folder
 ``mi_lego/assets/styles/<style>`` is replaced by the run's ``D_T.pt``, ``config.resolved.toml``,
 ``metrics.json``, ``log.jsonl`` and ``losses.png``.
 
-    python scripts/ship_styles.py --config configs/finetune_geometric.toml --runs runs/ship
-    python scripts/ship_styles.py --config configs/finetune_geometric.toml --styles big_eyes toon --no-ship
+    python scripts/ship_styles.py --config configs/finetune.toml --runs runs/ship
+    python scripts/ship_styles.py --config configs/finetune.toml --styles big_eyes toon --no-ship
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def finetune_style(config: dict, out_dir: Path, deps: dict) -> None:
     """Task: fine-tune one style (``config``: ``toml`` path, ``style``, ``run``); writes ``<style>.json``."""
     from mi_lego.config import load_config
     from mi_lego.io import atomic_write_text
-    from mi_lego.train.finetune import FinetuneConfig, finetune
+    from mi_lego.lego.finetune import FinetuneConfig, finetune
 
     cfg = load_config(FinetuneConfig, config["toml"], {"style": config["style"], "progress": False})
     run = Path(config["run"])
@@ -41,10 +41,10 @@ def finetune_style(config: dict, out_dir: Path, deps: dict) -> None:
 def main() -> int:
     from mi_lego.batch import Task, run_tasks
     from mi_lego.eval.benchmark import STYLES
-    from mi_lego.stylize import STYLE_ASSETS
+    from mi_lego.lego.stylize import STYLE_ASSETS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", required=True, help="fine-tune TOML (e.g. configs/finetune_geometric.toml)")
+    ap.add_argument("--config", required=True, help="fine-tune TOML (the shipped styles: configs/finetune.toml)")
     ap.add_argument("--styles", nargs="+", default=list(STYLES))
     ap.add_argument("--runs", default=str(REPO / "runs" / "ship"))
     ap.add_argument("--workers", type=int, default=2)

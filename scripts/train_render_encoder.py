@@ -4,7 +4,7 @@
     python scripts/train_render_encoder.py [--config configs/render_encoder.toml] [--out runs/render_encoder]
         [--steps N] [--set KEY=VALUE ...] [--resume] [--max-minutes M] [--ship]
 
-Renders random faces on the fly with scenes/encoder.xml (see mi_lego.encoders.training for
+Renders random faces on the fly with scenes/encoder.xml (see mi_lego.image_encoders.training for
 the objective and why). ``--ship`` copies the weights + config into the package assets, runs
 the validation (scripts/validate_encoders.py -> results/encoder_validation.md) and records its
 numbers in the assets' config.json. ``--resume --ship`` on a finished run ships it without
@@ -23,8 +23,8 @@ sys.path.insert(0, str(REPO))
 
 from mi_lego.cli import parse_set  # noqa: E402
 from mi_lego.config import load_config  # noqa: E402
-from mi_lego.encoders.embedded import ASSET_DIR  # noqa: E402
-from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
+from mi_lego.image_encoders.embedded import ASSET_DIR  # noqa: E402
+from mi_lego.image_encoders.training import EncoderTrainConfig, train_render_encoder  # noqa: E402
 from mi_lego.errors import MiLegoError  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info  # noqa: E402
 

@@ -6,7 +6,7 @@
 Rows: the embedded encoder, any CLIP given with --clip (e.g. clip:ViT-B-32 when its weights
 are in the cache), and three floors computed the same way: a randomly initialised CLIP
 ViT-B/32, the raw pixels of the render, and the true vertex offsets from the neutral face
-(the ceiling). The checks are defined in mi_lego.encoders.validation.
+(the ceiling). The checks are defined in mi_lego.image_encoders.validation.
 """
 
 import argparse
@@ -20,8 +20,8 @@ sys.path.insert(0, str(REPO))
 
 import torch  # noqa: E402
 
-from mi_lego.encoders import get_encoder, linear_to_srgb  # noqa: E402
-from mi_lego.encoders.validation import BARS, embed_fn, make_validation_set, passes, run_checks  # noqa: E402
+from mi_lego.image_encoders import get_encoder, linear_to_srgb  # noqa: E402
+from mi_lego.image_encoders.validation import BARS, embed_fn, make_validation_set, passes, run_checks  # noqa: E402
 from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 

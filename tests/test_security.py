@@ -68,11 +68,11 @@ def _refused(e: object, path: Path) -> None:
 
 
 def _library_loaders():
-    from mi_lego.encode import load_mage
-    from mi_lego.encode.train import attach_base_to_checkpoint, load_base
-    from mi_lego.encoders import get_encoder
+    from mi_lego.mage import load_mage
+    from mi_lego.mage.train import attach_base_to_checkpoint, load_base
+    from mi_lego.image_encoders import get_encoder
     from mi_lego.nets import load_checkpoint, read_checkpoint
-    from mi_lego.stylize import load_style
+    from mi_lego.lego.stylize import load_style
 
     return {
         "load_checkpoint": load_checkpoint, "read_checkpoint": read_checkpoint, "load_style": load_style,
@@ -94,8 +94,8 @@ def test_library_loaders_refuse_crafted_files(tmp_path, marker, name, kind):
 def test_training_resumes_refuse_crafted_files(tmp_path, marker, head_model):
     """pretrain, its linear init, the render-encoder trainer and train-mage, in-process (finetune and
     the rest: the CLI tests below)."""
-    from mi_lego.encode.train import TrainMageConfig, run_train_mage
-    from mi_lego.encoders.training import EncoderTrainConfig, train_render_encoder
+    from mi_lego.mage.train import TrainMageConfig, run_train_mage
+    from mi_lego.image_encoders.training import EncoderTrainConfig, train_render_encoder
     from mi_lego.nets import NetConfig, SurfaceDeformationNet
     from mi_lego.train import PretrainConfig, run_pretrain
     from mi_lego.train.linear_init import linear_basis_init
@@ -134,7 +134,7 @@ def test_train_render_encoder_script_resume_is_one_line(tmp_path, marker):
 
 def test_clip_weights_refuse_crafted_files(tmp_path, marker):
     pytest.importorskip("open_clip")
-    from mi_lego.encoders import EncoderError, get_encoder
+    from mi_lego.image_encoders import EncoderError, get_encoder
 
     bad = make_bad("crafted", tmp_path / "clip.pt", DT, marker)
     with pytest.raises(EncoderError) as e:
@@ -146,7 +146,7 @@ def test_npz_files_with_pickled_objects_are_refused(tmp_path, marker, head_model
     """The face-model data and the operator cache are npz files read with allow_pickle off."""
     import numpy as np
 
-    from mi_lego.encode.operators import content_hash, get_operators
+    from mi_lego.mage.operators import content_hash, get_operators
     from mi_lego.face import DataNotFoundError, FaceModel
 
     evil = np.array([_Evil(marker)], dtype=object)
@@ -163,9 +163,9 @@ def test_npz_files_with_pickled_objects_are_refused(tmp_path, marker, head_model
 
 def test_wrong_content_is_a_checkpoint_error(tmp_path):
     """Loadable files of another kind: a clear CheckpointError / StyleError, not a KeyError."""
-    from mi_lego.encode import load_mage
-    from mi_lego.encoders import get_encoder
-    from mi_lego.stylize import StyleError, load_style
+    from mi_lego.mage import load_mage
+    from mi_lego.image_encoders import get_encoder
+    from mi_lego.lego.stylize import StyleError, load_style
 
     with pytest.raises(CheckpointError, match="not MAGE"):
         load_mage(DS)
@@ -191,15 +191,15 @@ def test_house_rule_no_unsafe_loads_in_tracked_files():
 def test_every_user_error_class_derives_from_mi_lego_error():
     from mi_lego.cli import CLIError
     from mi_lego.config import ConfigError
-    from mi_lego.encode.operators import OperatorError
-    from mi_lego.encoders import EncoderError
-    from mi_lego.encoders.dlib_resnet import DlibFormatError
+    from mi_lego.mage.operators import OperatorError
+    from mi_lego.image_encoders import EncoderError
+    from mi_lego.image_encoders.dlib_resnet import DlibFormatError
     from mi_lego.eval.dlib_id import DlibUnavailable
     from mi_lego.face import DataNotFoundError, FaceModelError
     from mi_lego.mesh import MeshError
     from mi_lego.render.errors import RenderError
-    from mi_lego.styles import ExemplarError
-    from mi_lego.stylize import StyleError
+    from mi_lego.lego.exemplars import ExemplarError
+    from mi_lego.lego.stylize import StyleError
 
     for cls in (CLIError, ConfigError, OperatorError, EncoderError, DlibFormatError, DlibUnavailable,
                 DataNotFoundError, FaceModelError, MeshError, RenderError, ExemplarError, StyleError,
@@ -214,7 +214,7 @@ def test_every_user_error_class_derives_from_mi_lego_error():
 def _cli_cases(t: Path, target: Path) -> dict:
     """name -> (real file to truncate, where the bad file goes, argv using it)."""
     cfg = REPO / "configs"
-    ft = ["finetune", "--config", str(cfg / "finetune.toml"), "--style", "caricature", "--out", str(t / "ft"),
+    ft = ["finetune", "--config", str(cfg / "finetune_paper.toml"), "--style", "caricature", "--out", str(t / "ft"),
           "--no-progress"]
     anim = ["--target", "identity:0", "--out", str(t / "o")]
     return {

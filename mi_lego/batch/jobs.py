@@ -209,7 +209,7 @@ def render_one(config: dict, out_dir: Path, dep_outputs: dict) -> None:
 
 def resolve_style(style: str | os.PathLike) -> Path:
     """A style run folder, checkpoint or shipped style name -> its absolute path (checked, not loaded)."""
-    from ..stylize import STYLE_ASSETS
+    from ..lego.stylize import STYLE_ASSETS
 
     p = Path(style)
     if not p.exists() and (STYLE_ASSETS / str(style)).is_dir():
@@ -302,7 +302,7 @@ def score_tasks(meshes: Sequence[str | os.PathLike], exemplar: str | os.PathLike
 @functools.lru_cache(maxsize=2)
 def _encoder(spec: str):
     """One encoder per spec per worker process (tasks on the same worker share it)."""
-    from ..encoders import get_encoder
+    from ..image_encoders import get_encoder
 
     return get_encoder(spec)
 

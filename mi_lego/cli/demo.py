@@ -16,7 +16,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..config import load_config
-    from ..demo import DemoConfig, run_demo
+    from ..lego.demo import DemoConfig, run_demo
 
     cfg = load_config(DemoConfig, None, {"res": args.res, "spp": args.spp, "frames": args.frames,
                                          "lego": False if args.no_lego else None})

@@ -49,7 +49,7 @@ def train_mage(args) -> int:
     import json
 
     from ..config import load_config
-    from ..encode.train import TrainMageConfig, run_train_mage
+    from ..mage.train import TrainMageConfig, run_train_mage
 
     overrides = {**_parse_set(args.set), "base": args.base, "steps": args.steps, "seed": args.seed,
                  "num_threads": args.threads}
@@ -58,7 +58,7 @@ def train_mage(args) -> int:
     cfg = load_config(TrainMageConfig, args.config, overrides)
     from pathlib import Path
 
-    from ..encode.train import attach_base_to_checkpoint
+    from ..mage.train import attach_base_to_checkpoint
 
     if args.attach_only:
         if not cfg.base:
@@ -82,7 +82,7 @@ def encode(args) -> int:
     import numpy as np
     import torch
 
-    from ..encode import load_mage
+    from ..mage import load_mage
     from ..io import atomic_path, atomic_write_text
     from ..mesh import load_mesh
 

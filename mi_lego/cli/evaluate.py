@@ -75,7 +75,7 @@ def score(args) -> int:
 
     import torch
 
-    from ..encoders import get_encoder
+    from ..image_encoders import get_encoder
     from ..eval.scores import cosine_scores, embed_views, score_name
     from ..io import atomic_write_text
     from ..mesh import MeshError, load_mesh

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-#: The demo's clip (``mi_lego.stylize.run_lego_demo``).
+#: The demo's clip (``mi_lego.lego.demo.run_lego_demo``).
 DEMO_CLIP_SPEC = "jawOpen=0:1, mouthSmile_L=0:0.8"
 
 
@@ -34,7 +34,7 @@ def register(sub) -> None:
 
 def export(args) -> int:
     from ..export import export_face, format_report
-    from ..stylize import parse_ranges
+    from ..lego.stylize import parse_ranges
 
     clip = None if args.no_clip else parse_ranges(args.clip)
     r = export_face(args.out, args.style, args.target, args.template, args.albedo, clip, args.frames, args.fps,

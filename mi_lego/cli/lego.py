@@ -54,6 +54,8 @@ def register(sub) -> None:
     p.add_argument("--ds", help="D_S checkpoint (file or folder)")
     p.add_argument("--ablation", choices=("none", "no-style", "direct-style", "single-view"), default="none")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--force", action="store_true",
+                   help="go on when the divergence guard fires (L_vert up 10x, or D_T(z_ref) farther from M_T than D_S)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="override a config key")
     p.set_defaults(func=finetune)
 
@@ -65,6 +67,8 @@ def register(sub) -> None:
     p.add_argument("--frame", default="model", choices=("model", "target"),
                    help="output in the normalised frame (default) or the target's coordinates")
     p.add_argument("--neutral", action="store_true", help="drop the fitted expression")
+    p.add_argument("--no-detail", action="store_true",
+                   help="output D_T(c) only (the paper's output) instead of the target's own surface under the style")
     _add_encode(p)
     p.set_defaults(func=stylize)
 
@@ -93,7 +97,7 @@ def register(sub) -> None:
 
 
 def exemplar_init(args) -> int:
-    from ..styles import init_exemplar
+    from ..lego.exemplars import init_exemplar
 
     ex = init_exemplar(args.out, args.identity_seed, args.sigma, args.region)
     print(f"wrote {args.out}/M_S.obj ({ex.ms.shape[0]} vertices) and coefficients.json; "
@@ -104,12 +108,12 @@ def exemplar_init(args) -> int:
 def exemplar_sculpt(args) -> int:
     from pathlib import Path
 
-    from ..styles import STYLE_ROOT, sculpt_recipe
+    from ..lego.exemplars import STYLE_ROOT, exemplar_dir, sculpt_recipe
 
-    r = Path(args.recipe)
+    r, out = Path(args.recipe), args.out
     if not r.is_file() and (STYLE_ROOT / args.recipe / "recipe.toml").is_file():
-        r = STYLE_ROOT / args.recipe / "recipe.toml"
-    ex = sculpt_recipe(r, args.out)
+        r, out = STYLE_ROOT / args.recipe / "recipe.toml", out or exemplar_dir(args.recipe)
+    ex = sculpt_recipe(r, out)
     stats = json.loads((ex.path / "sculpt.json").read_text())
     res = stats["identity_residual"]
     print(f"{ex.name}: wrote {ex.path}/M_S.obj, M_T.obj; {stats['n_moved']} vertices moved (max "
@@ -120,7 +124,7 @@ def exemplar_sculpt(args) -> int:
 
 def exemplar_check(args) -> int:
     from ..face import FaceModel
-    from ..styles import identity_residual, load_exemplar
+    from ..lego.exemplars import identity_residual, load_exemplar
 
     ex = load_exemplar(args.folder)
     res = identity_residual(ex.mt, FaceModel(ex.region), ex.expression)
@@ -132,10 +136,10 @@ def exemplar_check(args) -> int:
 
 def fit(args) -> int:
     from ..face import FaceModel
-    from ..fit import FitConfig
+    from ..lego.fit import FitConfig
     from ..io import atomic_write_text
     from ..mesh import save_mesh
-    from ..stylize import fit_coefficients
+    from ..lego.fit import fit_coefficients
 
     model = FaceModel("head")
     r = fit_coefficients(args.target, model, FitConfig(rounds=args.rounds, fit_expression=not args.no_expression),
@@ -162,7 +166,7 @@ def _overrides(args) -> dict:
     from . import parse_set
 
     ov = {"style": args.style, "iterations": args.iterations, "res": args.res, "encoder": args.encoder,
-          "ds": args.ds, "progress": False if args.no_progress else None}
+          "ds": args.ds, "progress": False if args.no_progress else None, "force": True if args.force else None}
     ov.update({"no-style": {"style_loss": "none"}, "direct-style": {"style_loss": "direct"},
                "single-view": {"single_view": True}, "none": {}}[args.ablation])
     ov.update(parse_set(args.set))
@@ -204,7 +208,7 @@ def _finished(out: Path, iterations: int, args) -> bool:
 
 def finetune(args) -> int:
     from ..config import load_config
-    from ..train.finetune import FinetuneConfig, finetune as run
+    from ..lego.finetune import FinetuneConfig, finetune as run
 
     cfg = load_config(FinetuneConfig, args.config, _overrides(args))
     out = Path(args.out)
@@ -227,7 +231,7 @@ def _identity_of(target: str, model, args=None):
         except ValueError:
             raise CLIError(f"--target {target!r}: expected identity:SEED") from None
         return model.sample_identity(1, seed, 0.8), torch.zeros(1, model.n_expression)
-    from ..stylize import fit_coefficients
+    from ..lego.fit import fit_coefficients
 
     r = fit_coefficients(target, model, method=getattr(args, "encode", "auto"), mage=getattr(args, "mage", None))
     return r.identity, r.expression
@@ -239,7 +243,7 @@ def stylize(args) -> int:
     from ..face import FaceModel
     from ..mesh import save_mesh
     from ..reconstruct.stylize_photo import is_reconstruction, stylize_photo
-    from ..stylize import load_style, stylize_target
+    from ..lego.stylize import load_style, stylize_target
 
     if is_reconstruction(args.target):  # a `mi-lego reconstruct` folder: keeps the person's albedo (UVs)
         r = stylize_photo(args.target, load_style(args.style), args.out, neutral=args.neutral)
@@ -250,16 +254,17 @@ def stylize(args) -> int:
     style = load_style(args.style)
     expr = torch.zeros(1, model.n_expression) if args.neutral else None
     r = stylize_target(args.target, style, args.template, model, expression=expr, frame=args.frame,
-                       encode=args.encode, mage=args.mage)
+                       encode=args.encode, mage=args.mage, detail=not args.no_detail)
     save_mesh(args.out, r["verts"], r["faces"] if len(r["faces"]) else None)
-    print(f"stylize {args.target} with {style.name}: {r['fit'].method} RMS {r['fit'].rms:.5f}; wrote {args.out} "
+    det = (f"; the target's surface on {100 * r['detail'].coverage:.0f} % of the skin" if r.get("detail") else "")
+    print(f"stylize {args.target} with {style.name}: {r['fit'].method} RMS {r['fit'].rms:.5f}{det}; wrote {args.out} "
           f"({r['verts'].shape[0]} vertices, template {args.template})")
     return 0
 
 
 def animate(args) -> int:
     from ..face import FaceModel
-    from ..stylize import animate as run, load_style, parse_ranges
+    from ..lego.stylize import animate as run, load_style, parse_ranges
 
     model = FaceModel("head")
     if Path(args.out).suffix.lower() in (".glb", ".gltf"):  # a glTF rig with the sweep as its clip
@@ -281,7 +286,7 @@ def interpolate(args) -> int:
     import numpy as np
 
     from ..face import FaceModel
-    from ..stylize import interpolate as run, load_style
+    from ..lego.stylize import interpolate as run, load_style
 
     model = FaceModel("head")
     ident, _ = _identity_of(args.target, model, args)

@@ -109,9 +109,10 @@ def render_cmd(args) -> int:
     from ..render.regression import render_reference
 
     rig = Path(args.rig)
-    if not rig.is_file() and not rig.is_absolute():  # default / relative: also look next to the package
-        alt = Path(__file__).resolve().parents[2] / rig
-        rig = alt if alt.is_file() else rig
+    if not rig.is_file() and not rig.is_absolute():  # default / relative: also look among the shipped rigs
+        from ..resources import scene
+
+        rig = scene(rig) if scene(rig).is_file() else rig
     args.rig = str(rig)
     out = Path(args.out)
     old = _prepare_out(out, args.overwrite)

@@ -84,7 +84,7 @@ def style_recipe(style: str) -> dict:
     a folder holding ``recipe.toml``."""
     from pathlib import Path
 
-    from ..styles import STYLE_ROOT, ExemplarError, read_recipe
+    from ..lego.exemplars import STYLE_ROOT, ExemplarError, read_recipe
 
     p = Path(style)
     for path in (STYLE_ROOT / style / "recipe.toml", p / "recipe.toml", p):
@@ -97,7 +97,7 @@ def ground_truth(style: str, verts, model) -> np.ndarray:
     """``GT(T)``: the style's recipe applied to the face ``verts`` (V, 3) of ``model``'s topology.
 
     Returns float32 (V, 3). Raises ``ExemplarError`` for a recipe that moves no vertex."""
-    from ..styles import ExemplarError, sculpt
+    from ..lego.exemplars import ExemplarError, sculpt
 
     v = np.asarray(verts.numpy() if torch.is_tensor(verts) else verts, np.float32)
     gt = sculpt(v, model.faces, style_recipe(style)["edit"], model)
@@ -108,9 +108,9 @@ def ground_truth(style: str, verts, model) -> np.ndarray:
 
 def span_residual(mt, model, expression=None) -> dict[str, float]:
     """How far an exemplar M_T lies outside the identity span, in % of its diagonal:
-    ``{"rms_pct", "max_pct"}`` (:func:`mi_lego.styles.identity_residual`, RMS over all vertices
+    ``{"rms_pct", "max_pct"}`` (:func:`mi_lego.lego.exemplars.identity_residual`, RMS over all vertices
     and the largest vertex residual). The benchmark asks ``max_pct >= 0.5``."""
-    from ..styles import identity_residual
+    from ..lego.exemplars import identity_residual
 
     mt = torch.as_tensor(np.asarray(mt, np.float32))
     r = identity_residual(mt, model, expression)

@@ -2,9 +2,9 @@
 
 The exemplar's deformation ``M_S -> M_T`` is copied onto a target triangle by triangle:
 
-1. the target is aligned into the source frame by a similarity (:func:`mi_lego.fit.umeyama`)
+1. the target is aligned into the source frame by a similarity (:func:`mi_lego.mesh.registration.umeyama`)
    on paired marker vertices (:func:`dt_markers`: the 68 landmarks + 9 forehead points);
-2. every target triangle takes the deformation gradient (:func:`deformation_gradients`) of
+2. every target triangle takes the deformation gradient (:func:`mi_lego.mesh.deformation.deformation_gradients`) of
    its source triangle: the same index for the same topology, else the source triangle
    closest to its centroid (:func:`triangle_correspondence`);
 3. the deformed target minimises ``sum_j area_j ||T_j(x) - S_c(j)||_F^2`` with the markers
@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as sla
 
-from ..fit import _closest_on_mesh, umeyama
 from ..mesh import MeshError, validate_mesh
+from ..mesh.deformation import (_arr, deformation_gradients, factor_spd, gradient_operator,  # noqa: F401
+                               triangle_frames, vertex_mass)
+from ..mesh.registration import closest_points, umeyama
 
 #: Forehead marker grid: rows at these fractions of the brow-top to nose-base height above
 #: the brow top, columns at these fractions of the brows' half-width about their centre.
@@ -37,13 +38,6 @@ FOREHEAD_COLS = (-0.5, 0.0, 0.5)
 #: Weight of the null-space regularisation, relative to the Poisson matrix's mean diagonal.
 NULL_SPACE_WEIGHT = 1e-9
 MIN_MARKERS = 4
-
-
-def _arr(x, dtype=np.float64) -> np.ndarray:
-    """numpy copy of an array or a (cpu / cuda, grad or not) torch tensor."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype)
 
 
 def dt_markers(model) -> np.ndarray:
@@ -70,40 +64,12 @@ def dt_markers(model) -> np.ndarray:
     return np.concatenate([lm, front[d2.argmin(0)]]).astype(np.int64)
 
 
-def _frames(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """S&P's per-triangle frames (F, 3, 3), columns ``v2 - v1, v3 - v1, n / sqrt(|n|)``
-    (``n`` the edge cross product): the fourth vertex along the scaled normal."""
-    a, b, c = (verts[faces[:, k]] for k in range(3))
-    e1, e2 = b - a, c - a
-    n = np.cross(e1, e2)
-    n = n / np.sqrt(np.linalg.norm(n, axis=1, keepdims=True))
-    return np.stack([e1, e2, n], axis=-1)
-
-
-def deformation_gradients(verts, faces, deformed) -> np.ndarray:
-    """Per-triangle deformation gradients ``T_j = V~_j V_j^-1``: float64 (F, 3, 3).
-
-    Args:
-        verts: float (V, 3) undeformed; deformed: float (V, 3) the same vertices moved;
-            faces: int (F, 3). ``V_j`` / ``V~_j``: :func:`_frames` (S&P's fourth vertex).
-    ``T_j`` maps undeformed edge (and scaled normal) vectors to deformed ones, so
-    ``T_j @ (p - v1) + v1'`` moves the triangle's points; it is dimensionless.
-    Raises :class:`MeshError` for a degenerate undeformed triangle (``V_j`` singular).
-    """
-    v, d, f = _arr(verts), _arr(deformed), _arr(faces, np.int64)
-    validate_mesh(v, f, "undeformed mesh")
-    validate_mesh(d, f, "deformed mesh", allow_degenerate=True)
-    if d.shape != v.shape:
-        raise MeshError(f"deformed vertices have shape {d.shape}, the undeformed {v.shape}")
-    return _frames(d, f) @ np.linalg.inv(_frames(v, f))
-
-
 def triangle_correspondence(tgt_verts, tgt_faces, src_verts, src_faces) -> np.ndarray:
     """For each target triangle the source triangle it takes its deformation from: int64 (F_tgt,).
 
     The source surface must already be registered onto the target (same frame, e.g. a
     face-model fit of the target). Each target triangle gets the source triangle holding the
-    closest source-surface point to its centroid (libigl AABB, :func:`mi_lego.fit._closest_on_mesh`).
+    closest source-surface point to its centroid (libigl AABB, :func:`mi_lego.mesh.registration.closest_points`).
     Nothing is rejected: unlike S&P's search there is no distance or normal-compatibility
     test, so a target part the source lacks still takes its nearest source triangle's
     gradient (check the registration, not this function, when that matters).
@@ -112,23 +78,8 @@ def triangle_correspondence(tgt_verts, tgt_faces, src_verts, src_faces) -> np.nd
     sv, sf = _arr(src_verts), _arr(src_faces, np.int64)
     validate_mesh(tv, tf, "target")
     validate_mesh(sv, sf, "registered source", allow_degenerate=True)
-    _, fi, _ = _closest_on_mesh(tv[tf].mean(1), sv, sf)
+    _, fi, _ = closest_points(tv[tf].mean(1), sv, sf)
     return fi
-
-
-def _gradient_operator(verts: np.ndarray, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
-    """``G`` (3F, V): row ``3j + k`` gives component k of the in-plane gradient of a scalar
-    vertex function on triangle j; and the triangle areas (F,)."""
-    W = np.linalg.inv(_frames(verts, faces))
-    w1, w2 = W[:, 0], W[:, 1]  # the rows of V^-1 that act on the two edges: in-plane
-    vals = np.stack([-(w1 + w2), w1, w2], axis=-1)  # (F, 3 components, 3 corners)
-    F = len(faces)
-    rows = np.broadcast_to((3 * np.arange(F)[:, None] + np.arange(3))[..., None], vals.shape)
-    cols = np.broadcast_to(faces[:, None, :], vals.shape)
-    G = sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * F, len(verts)))
-    area = 0.5 * np.linalg.norm(np.cross(verts[faces[:, 1]] - verts[faces[:, 0]],
-                                         verts[faces[:, 2]] - verts[faces[:, 0]]), axis=1)
-    return G, area
 
 
 def _check(src, src_faces, src_def, tgt, tgt_faces, sm, tm, corr, registered, weight) -> None:
@@ -157,11 +108,6 @@ def _check(src, src_faces, src_def, tgt, tgt_faces, sm, tm, corr, registered, we
                         f"[0, {len(src_faces)}), got shape {corr.shape}")
     if weight is not None and not (np.isfinite(weight) and weight > 0):
         raise MeshError(f"marker_weight must be None (hard markers) or a positive number, got {weight}")
-
-
-def _vertex_mass(verts: np.ndarray, faces: np.ndarray, area: np.ndarray) -> np.ndarray:
-    """Barycentric vertex areas (V,): a third of each incident triangle's area."""
-    return np.bincount(faces.ravel(), np.repeat(area / 3, 3), minlength=len(verts))
 
 
 def deformation_transfer(src_verts, src_faces, src_deformed, tgt_verts, tgt_faces, src_markers, tgt_markers,
@@ -215,15 +161,15 @@ def deformation_transfer(src_verts, src_faces, src_deformed, tgt_verts, tgt_face
         ref_src, ref_tgt = (reg, tgt) if reg is not None else (src, x0)
         if corr is None:
             corr = triangle_correspondence(ref_tgt, tf, ref_src, sf)
-        _, fi, bary = _closest_on_mesh(ref_tgt, ref_src, sf)  # for the null-space pull only
+        _, fi, bary = closest_points(ref_tgt, ref_src, sf)  # for the null-space pull only
         vdisp = np.einsum("nk,nkd->nd", bary, disp[sf[fi]])
 
     S = deformation_gradients(src, sf, src_def)[corr]
-    G, area = _gradient_operator(x0, tf)
+    G, area = gradient_operator(x0, tf)
     aw = np.repeat(area, 3)
     K = (G.T @ sp.diags(aw) @ G).tocsr()
     rhs = G.T @ (aw[:, None] * S.transpose(0, 2, 1).reshape(-1, 3))  # row 3j+k, column r: S_j[r, k]
-    mass = _vertex_mass(x0, tf, area)
+    mass = vertex_mass(x0, tf, area)
     scale = K.diagonal().mean()
     lam = NULL_SPACE_WEIGHT * scale / mass.mean()
     K = K + sp.diags(lam * mass)
@@ -244,17 +190,10 @@ def _solve(K: sp.csc_matrix, rhs: np.ndarray, fixed: np.ndarray, goal: np.ndarra
         w[fixed] = float(weight) * scale
         rhs = rhs.copy()
         rhs[fixed] += w[fixed, None] * goal
-        return _factor(K + sp.diags(w)).solve(rhs)
+        return factor_spd(K + sp.diags(w)).solve(rhs)
     free = np.setdiff1d(np.arange(K.shape[0]), fixed)
     x = np.empty_like(rhs)
     x[fixed] = goal
     Kf = K[free][:, free]
-    x[free] = _factor(Kf).solve(rhs[free] - K[free][:, fixed] @ goal)
+    x[free] = factor_spd(Kf).solve(rhs[free] - K[free][:, fixed] @ goal)
     return x
-
-
-def _factor(K: sp.spmatrix):
-    """Sparse LU of a symmetric positive definite matrix: symmetric ordering, no pivoting
-    (30x faster than SuperLU's default on these systems; SPD needs no pivots)."""
-    return sla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                    options={"SymmetricMode": True})

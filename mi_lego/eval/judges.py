@@ -7,6 +7,9 @@ Errors are given in % of the target's bounding-box diagonal (about 2.0 normalise
 
 - :func:`gt_error`: mean and 95th-percentile per-vertex error over the face, the moved
   region and the named regions (:func:`region_masks`);
+- :func:`surface_error`: mean distance of the output's vertices to the GT *surface* (a
+  point sliding along the surface costs nothing: the judge of shape alone, for methods whose
+  correspondence differs from the face model's);
 - :func:`style_fraction`: ``1 - mean|d_method - d_GT| / mean|d_GT|`` (1 perfect, 0 nothing);
 - :func:`normal_error`: mean angle between vertex normals (degrees), the Toonify3D metric;
 - :func:`expression_ratios` / :func:`lip_gaps`: is the stylized face still animated like D_S?
@@ -86,6 +89,19 @@ def gt_error(out, gt, masks: dict[str, np.ndarray], diag: float) -> dict[str, fl
     return res
 
 
+def surface_error(out, gt, faces, mask: np.ndarray, diag: float) -> dict[str, float]:
+    """Distance of the vertices ``out[mask]`` (float (V, 3)) to the surface of ``gt`` (float
+    (V, 3), triangles ``faces`` int (F, 3)), in % of ``diag``: ``{"mean", "p95"}``.
+
+    Unlike :func:`gt_error` it does not charge a vertex for sliding along the surface, so it
+    judges the shape alone (libigl's exact point-to-triangle distance)."""
+    from ..mesh.registration import closest_points
+
+    d2 = closest_points(_np(out)[mask], _np(gt), _np(faces))[0]
+    e = np.sqrt(d2) * (100.0 / diag)
+    return {"mean": float(e.mean()), "p95": float(np.percentile(e, 95))}
+
+
 def style_fraction(d_method, d_gt, mask: np.ndarray | None = None) -> float:
     """``1 - mean_v |d_method - d_GT| / mean_v |d_GT|`` over ``mask`` (all vertices if None).
 
@@ -119,7 +135,7 @@ def normal_error(out, gt, faces, mask: np.ndarray | None = None) -> float:
 def expression_amplitude(net, identity: torch.Tensor, points: torch.Tensor, n_expression: int) -> np.ndarray:
     """Per blend shape k: ``sum_{c, v} |net(points, c, e_k) - net(points, c, 0)|`` over the N
     identities (float32 (N, n_id)) and the template ``points`` (V, 3). float64 (n_expression,)."""
-    from ..stylize import stylize
+    from ..lego.stylize import stylize
 
     N = identity.shape[0]
     base = stylize(net, identity, torch.zeros(N, n_expression), points)               # (N, V, 3)
@@ -146,7 +162,7 @@ def lip_gaps(net, identity: torch.Tensor, points: torch.Tensor, model,
              weights: tuple[float, ...] = (0.3, 0.6, 1.0)) -> np.ndarray:
     """Mean inner-lip gap (normalised units) of ``net(identity, jawOpen = w)`` over the N
     identities, for each ``w`` in ``weights``: float64 (len(weights),)."""
-    from ..stylize import mouth_opening, stylize
+    from ..lego.stylize import mouth_opening, stylize
 
     out = []
     for w in weights:

@@ -16,8 +16,11 @@ import numpy as np
 
 GROUP_TITLES = {"original": "original", "loop": "Loop-1", "simplified": "simplified 1/4",
                 "other": "other (isotropic, points)", "all": "all forms"}
-METHOD_TITLES = {"lego": "LeGO (full)", "lego_no-style": "LeGO, no L_style", "lego_direct-style": "LeGO, direct L_style",
-                 "lego_single-view": "LeGO, single view", "lego_geometric": "LeGO, geometric terms only (candidate)",
+METHOD_TITLES = {"lego": "LeGO (shipped: geometric D_T + the target's surface)",
+                 "lego_no-detail": "LeGO, D_T(c) output (no target surface)",
+                 "lego_paper": "LeGO, the paper's losses (vertex + render terms)",
+                 "lego_no-style": "paper's losses, no L_style", "lego_direct-style": "paper's losses, direct L_style",
+                 "lego_single-view": "paper's losses, single view", "lego_render-only": "LeGO, render terms only",
                  "dt": "Deformation Transfer",
                  "offset_encoded": "offset on encoded face", "offset_true": "offset, true correspondence (oracle)",
                  "span": "face-model span"}
@@ -46,6 +49,8 @@ def table1_markdown(res: dict, provenance: list[str]) -> str:
               "Deformation Transfer needs triangles).", ""]
     for title, key, nd in (("Style fraction (higher is better)", "style_fraction", 3),
                            ("GT error, face region, mean % diag (lower is better)", "face_mean", 3),
+                           ("GT surface error: face vertices to the GT surface, mean % diag (lower is better)",
+                            "surface_mean", 3),
                            ("GT error, face region, 95th percentile % diag", "face_p95", 3),
                            ("GT error, moved region, mean % diag", "moved_mean", 3),
                            ("Normal angular error against GT, face region, degrees", "normal_deg", 2)):
@@ -166,8 +171,9 @@ def grid_figure(rows: list[tuple[str, list[tuple[str, np.ndarray]]]], faces, pat
 
     from ..render import Renderer
 
-    repo = Path(__file__).resolve().parents[2]
-    rend = Renderer(repo / "scenes" / "encoder.xml", torch.as_tensor(faces), res=res, spp=spp, sppc=1)
+    from ..resources import scene
+
+    rend = Renderer(scene("encoder"), torch.as_tensor(faces), res=res, spp=spp, sppc=1)
     ids = list(rend.view_ids)
     cols = [c for c, _ in rows[0][1]]
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(1.9 * len(cols), 1.05 * len(rows) + 0.4), squeeze=False)

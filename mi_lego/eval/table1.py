@@ -5,10 +5,15 @@ fine-tune never optimises (:mod:`mi_lego.eval.judges`), as a task graph for
 Rows (:data:`METHODS`), each turning a target (any input form) into a stylized face of the
 ``head`` topology, and the same pipeline's unstylized face, both in the target's frame:
 
-- ``lego``: ``D_T(c)`` with ``c`` MAGE's encoding of the target, against ``D_S(c)``;
-- ``lego_no-style`` / ``lego_direct-style`` / ``lego_single-view``: the paper's ablations;
-- ``lego_geometric``: D_T fine-tuned on geometric terms only (:data:`GEOMETRIC_CONFIG`, no
-  renders), the method issue's candidate;
+- ``lego``: the shipped method, as ``mi-lego stylize`` runs it: the shipped D_T (geometric terms
+  only, the default ``configs/finetune.toml``), ``c`` MAGE's encoding of the target, and the
+  target's own surface carried over (:func:`mi_lego.lego.transport.with_detail`):
+  ``S(c) + D_T(c) - D_S(c)`` against ``S(c)``;
+- ``lego_no-detail``: the same D_T, the paper's output ``D_T(c)`` against ``D_S(c)``;
+- ``lego_paper``: the paper's losses (L_vert + CLIP / in / across / style through the 64 px
+  rig; the styles shipped before the method issue), ``D_T(c)``;
+- ``lego_no-style`` / ``lego_direct-style`` / ``lego_single-view``: the paper's ablations of it;
+- ``lego_render-only``: render terms only (the paper's losses without L_vert);
 - ``dt``: Deformation Transfer of ``M_S -> M_T`` onto the target mesh itself
   (:mod:`mi_lego.eval.deformation_transfer`; correspondence: the topology's own for the
   original form, else MAGE's encoded face; meshes only), against the input;
@@ -35,19 +40,28 @@ import torch
 
 from ..errors import MiLegoError
 from ..io import atomic_path, atomic_write_text
+from ..resources import config, scene
 from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
 
-REPO = Path(__file__).resolve().parents[2]
-#: The issue-16 candidate: D_T from geometric terms only (no renders), its config file.
-GEOMETRIC_CONFIG = REPO / "configs" / "finetune_geometric.toml"
-METHODS = ("lego", "lego_no-style", "lego_direct-style", "lego_single-view", "lego_geometric", "dt",
-           "offset_encoded", "offset_true", "span")
+#: The shipped method's fine-tune (geometric terms only, no renders): the default config.
+SHIPPED_CONFIG = config("finetune")
+METHODS = ("lego", "lego_no-detail", "lego_paper", "lego_no-style", "lego_direct-style", "lego_single-view",
+           "lego_render-only", "dt", "offset_encoded", "offset_true", "span")
+#: The D_T each LeGO row uses (:func:`style_run`): ``shipped`` = mi_lego/assets/styles (the
+#: default config), the others fine-tuned with the paper's losses + an ablation.
+LEGO_VARIANT = {"lego": "shipped", "lego_no-detail": "shipped", "lego_paper": "none",
+                "lego_no-style": "no-style", "lego_direct-style": "direct-style",
+                "lego_single-view": "single-view", "lego_render-only": "render-only"}
 #: w_style of the shipped styles (mi_lego/assets/styles/README.md); new styles take 0.0015.
 STYLE_WEIGHT = {"big_cranium": 0.0005, "caricature": 0.001, "short_nose": 0.00025}
 FINETUNE_OVERRIDES = {"iterations": 100, "lr": 1e-5, "w_vert": 20000.0, "embedding_loss": "direction",
-                      "grad_smoothing": 300.0, "progress": False}
+                      "grad_smoothing": 300.0, "progress": False, "force": True}  # force: as measured, guard or not
 ABLATION = {"none": {}, "no-style": {"style_loss": "none"}, "direct-style": {"style_loss": "direct"},
-            "single-view": {"single_view": True}}
+            "single-view": {"single_view": True}, "render-only": {"w_vert": 0.0}}
+
+
+#: Bumped when :func:`_judge` gains a judge, so cached method rows are recomputed (2: surface error).
+JUDGES_VERSION = 2
 
 
 class Table1Error(MiLegoError, ValueError):
@@ -108,21 +122,21 @@ def _masks():
 @functools.lru_cache(maxsize=1)
 def _ds():
     from ..nets import load_checkpoint
-    from ..train.finetune import DS_ASSET, resolve_ds_path
+    from ..lego.finetune import DS_ASSET, resolve_ds_path
 
     return load_checkpoint(resolve_ds_path(DS_ASSET))[0].eval()
 
 
 @functools.lru_cache(maxsize=16)
 def _net(path: str):
-    from ..stylize import load_style
+    from ..lego.stylize import load_style
 
     return load_style(path).net
 
 
 @functools.lru_cache(maxsize=8)
 def _exemplar(style: str):
-    from ..styles import ensure_style
+    from ..lego.exemplars import ensure_style
 
     return ensure_style(style, _model())
 
@@ -183,7 +197,7 @@ def task_target(cfg: dict, out: Path, deps: dict) -> None:
 @_one_thread
 def task_encode(cfg: dict, out: Path, deps: dict) -> None:
     """``encoded/<face>.<form>.npz``: MAGE's identity, expression and the target->model similarity."""
-    from ..stylize import fit_coefficients
+    from ..lego.fit import fit_coefficients
 
     t = _load(deps[f"target.{cfg['face']}"][0])
     v, f = t[f"{cfg['form']}_v"], t[f"{cfg['form']}_f"]
@@ -208,18 +222,23 @@ def task_gt(cfg: dict, out: Path, deps: dict) -> None:
 
 
 def finetune_config(style: str, variant: str) -> dict:
-    """The fine-tune settings of a Table 1 D_T: the shipped styles' recipe + the ablation, or
-    (``geometric``) :data:`GEOMETRIC_CONFIG`."""
-    if variant == "geometric":
+    """The fine-tune settings of a Table 1 D_T: (``shipped``) :data:`SHIPPED_CONFIG`, the
+    default; otherwise the paper's losses as the styles shipped before issue 16 used them, plus
+    the ablation."""
+    if variant in ("shipped", "geometric"):
         import tomllib
 
-        return {**tomllib.loads(GEOMETRIC_CONFIG.read_text()), "style": style, "progress": False}
-    return {"style": style, **FINETUNE_OVERRIDES, "w_style": STYLE_WEIGHT.get(style, 0.0015), **ABLATION[variant]}
+        return {**tomllib.loads(SHIPPED_CONFIG.read_text()), "style": style, "progress": False}
+    import tomllib
+
+    paper = tomllib.loads(config("finetune_paper").read_text())
+    return {**paper, "style": style, **FINETUNE_OVERRIDES, "w_style": STYLE_WEIGHT.get(style, 0.0015),
+            **ABLATION[variant]}
 
 
 def task_finetune(cfg: dict, out: Path, deps: dict) -> None:
     """``<finetune_dir>/<style>_<variant>/D_T.pt``: fine-tuned when missing (kept across runs)."""
-    from ..train.finetune import FinetuneConfig, finetune
+    from ..lego.finetune import FinetuneConfig, finetune
 
     run = Path(cfg["run"])
     if not (run / "D_T.pt").is_file():
@@ -229,14 +248,17 @@ def task_finetune(cfg: dict, out: Path, deps: dict) -> None:
 
 
 def style_run(style: str, variant: str, finetune_dir: Path, lego_dir: str = "") -> Path:
-    """The D_T of a style and LeGO variant: for the full method ``lego_dir/<style>`` when given,
-    else the shipped asset; otherwise (and for styles that ship none) the fine-tune cache."""
-    from ..stylize import STYLE_ASSETS
+    """The D_T of a style and LeGO variant: for the shipped method ``lego_dir/<style>`` when
+    given, else the shipped asset, else the fine-tune cache (``<style>_geometric``, fine-tuned
+    with the default config); every other variant from the fine-tune cache."""
+    from ..lego.stylize import STYLE_ASSETS
 
-    if variant == "none" and lego_dir:
-        return Path(lego_dir) / style
-    if variant == "none" and (STYLE_ASSETS / style / "D_T.pt").is_file():
-        return STYLE_ASSETS / style
+    if variant == "shipped":
+        if lego_dir:
+            return Path(lego_dir) / style
+        if (STYLE_ASSETS / style / "D_T.pt").is_file():
+            return STYLE_ASSETS / style
+        return finetune_dir / f"{style}_geometric"
     return finetune_dir / f"{style}_{variant}"
 
 
@@ -259,15 +281,23 @@ class _Encoded:
 def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
     """(stylized, unstylized) float32 (V, 3) of ``method`` for one target form, head topology,
     target frame; None where the method does not apply (offset_true / dt on other inputs)."""
-    from ..stylize import stylize
+    from ..lego.stylize import stylize
 
     model, ex = _model(), _exemplar(cfg["style"])
     offset = (ex.mt - ex.ms).numpy()
     if method.startswith("lego"):
         pts = model.neutral
-        net = _net(cfg["run"])
-        return (enc.to_target(stylize(net, enc.identity, enc.expression, pts)[0]),
-                enc.to_target(stylize(_ds(), enc.identity, enc.expression, pts)[0]))
+        with torch.no_grad():
+            a = stylize(_net(cfg["run"]), enc.identity, enc.expression, pts)[0]
+            b = stylize(_ds(), enc.identity, enc.expression, pts)[0]
+        if method == "lego":  # the shipped pipeline: the target's own surface under the style
+            from ..lego.transport import with_detail
+
+            f = t[f"{form}_f"]
+            out, _ = with_detail(a, b, model.faces, enc.to_model(t[f"{form}_v"]), f if len(f) else None,
+                                 _skin())
+            a, b = out, out - (a - b)  # S(c) + D_T(c) - D_S(c) against S(c)
+        return enc.to_target(a), enc.to_target(b)
     with torch.no_grad():
         face = model(enc.identity, enc.expression)[0].numpy()
     if method == "offset_encoded":
@@ -284,6 +314,13 @@ def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
     raise Table1Error(f"unknown method {method!r}")
 
 
+@functools.lru_cache(maxsize=1)
+def _skin() -> np.ndarray:
+    from ..lego.transport import skin_mask
+
+    return skin_mask(_model().neutral, _model())
+
+
 @functools.lru_cache(maxsize=8)
 def _span_offset(style: str) -> torch.Tensor:
     """Identity coefficients of M_T (least squares on the identity basis) minus those of M_S."""
@@ -296,7 +333,7 @@ def _span_offset(style: str) -> torch.Tensor:
 
 def _dt_outputs(style: str, t: dict, form: str, enc: _Encoded, face_model: np.ndarray):
     """Deformation Transfer onto the target form's own mesh, read back at the head topology."""
-    from ..fit import _closest_on_mesh
+    from ..mesh.registration import closest_points
     from .deformation_transfer import deformation_transfer, dt_markers
 
     f = t[f"{form}_f"]
@@ -313,7 +350,7 @@ def _dt_outputs(style: str, t: dict, form: str, enc: _Encoded, face_model: np.nd
     _, tm = _nearest_vertices(reg[mk], v)
     out = deformation_transfer(ex.ms.numpy(), src_f, ex.mt.numpy(), v, f, mk, tm, registered_src=reg)
     # read both meshes back at the head-topology positions of the target (its true surface)
-    _, fi, bary = _closest_on_mesh(t["verts"], v, f)
+    _, fi, bary = closest_points(t["verts"], v, f)
     back = lambda x: np.einsum("nk,nkd->nd", bary, x[f[fi]]).astype(np.float32)  # noqa: E731
     return back(out), back(v)
 
@@ -326,7 +363,7 @@ def _nearest_vertices(pts: np.ndarray, verts: np.ndarray):
 
 
 def _judge(out: np.ndarray, base: np.ndarray, gt: np.ndarray, target: np.ndarray) -> dict:
-    from .judges import diagonal, gt_error, moved_mask, normal_error, style_fraction
+    from .judges import diagonal, gt_error, moved_mask, normal_error, style_fraction, surface_error
 
     masks = _masks()
     d_gt = gt - target
@@ -338,6 +375,8 @@ def _judge(out: np.ndarray, base: np.ndarray, gt: np.ndarray, target: np.ndarray
     res["style_fraction"] = style_fraction(out - base, d_gt, masks["surface"])
     res["style_fraction_moved"] = style_fraction(out - base, d_gt, moved)
     res["normal_deg"] = normal_error(out, gt, _model().faces, masks["face"])
+    surf = surface_error(out, gt, _model().faces, masks["face"], diag)
+    res["surface_mean"], res["surface_p95"] = surf["mean"], surf["p95"]
     return res
 
 
@@ -425,17 +464,17 @@ def task_identity(cfg: dict, out: Path, deps: dict) -> None:
         from .dlib_id import DlibIdentity, id_scores, view_descriptors
 
         finder = DlibIdentity()
-        rend = Renderer(REPO / "scenes" / "encoder.xml", model.faces, res=160, spp=4, sppc=1,
+        rend = Renderer(scene("encoder"), model.faces, res=160, spp=4, sppc=1,
                         groups=model.vertex_groups)
         tdesc = view_descriptors(finder, rend, targets)[0]
         for m, v in rows.items():
             s = id_scores(finder, rend, v, targets, target_desc=tdesc)
             res[m].update({k: s[k] for k in ("ID[dlib]_dist", "ID[dlib]_retrieval", "ID[dlib]_found")})
     if cfg["encoder_scores"]:
-        from ..encoders import get_encoder
+        from ..image_encoders import get_encoder
         from .scores import sp_ip
 
-        rend = Renderer(REPO / "scenes" / "eval.xml", model.faces, res=cfg["res"], spp=4, sppc=1,
+        rend = Renderer(scene("eval"), model.faces, res=cfg["res"], spp=4, sppc=1,
                         groups=model.vertex_groups)
         mt = _exemplar(cfg["style"]).mt
         for spec in [cfg["encoder"]] + ([cfg["clip"]] if cfg.get("clip") else []):
@@ -449,7 +488,7 @@ def task_identity(cfg: dict, out: Path, deps: dict) -> None:
 # -- the task graph ------------------------------------------------------------------------------
 #: Rows without identity / encoder scores (their renders cost more than the row itself; this
 #: session's measurement of the candidate did not include them).
-IDENTITY_SKIP = ("lego_geometric",)
+IDENTITY_SKIP = ("lego_render-only",)
 
 
 def _sha256(path: Path) -> str:
@@ -480,21 +519,23 @@ def build_tasks(cfg: Table1Config, out: Path):
             tasks.append(Task(f"gt.{style}.{face}", fn + "task_gt", {"style": style, "face": face},
                               (f"gt/{style}.{face}.npz",), (f"target.{face}",)))
         for method in cfg.methods:
-            mcfg = {"style": style, "method": method, "faces": faces, "forms": cfg.forms}
+            mcfg = {"style": style, "method": method, "faces": faces, "forms": cfg.forms, "judges": JUDGES_VERSION}
             deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
             deps += [f"encode.{f}.{form}" for f in faces for form in cfg.forms]
             if method.startswith("lego"):
-                variant = method.partition("_")[2] or "none"
+                variant = LEGO_VARIANT[method]
                 run = style_run(style, variant, ft_dir, cfg.lego_dir)
                 if cfg.cached_only and not (run / "D_T.pt").is_file():
                     continue
                 mcfg["run"] = str(run)
                 mcfg["run_sha256"] = _sha256(run / "D_T.pt")  # a re-fine-tuned D_T reruns its rows
-                if run.parent == ft_dir:  # not shipped: fine-tuned once, cached in ft_dir
+                if run.parent == ft_dir and f"finetune.{style}.{variant}" not in {t.key for t in tasks}:
+                    # not shipped: fine-tuned once, cached in ft_dir (one task for rows sharing a D_T)
                     tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",
                                       {"style": style, "variant": variant, "run": str(run),
                                        "finetune": finetune_config(style, variant)},
                                       (f"finetunes/{style}_{variant}.json",)))
+                if run.parent == ft_dir:
                     deps.append(f"finetune.{style}.{variant}")
                 tasks.append(Task(f"expr.{style}.{method}", fn + "task_expression",
                                   {**base, "style": style, "method": method, "run": str(run),
@@ -574,7 +615,7 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
         if not have:
             continue
         summary[m] = {g: {k: _mean(cells[s][m][g][k] for s in have if g in cells[s][m])
-                          for k in ("style_fraction", "face_mean", "face_p95", "moved_mean", "normal_deg")}
+                          for k in ("style_fraction", "face_mean", "face_p95", "moved_mean", "normal_deg", "surface_mean")}
                       for g in groups}
         summary[m]["styles"] = have
     corr = {}
@@ -608,13 +649,13 @@ def _expression_summary(e: dict) -> dict:
 
 
 # -- the whole job -------------------------------------------------------------------------------
-FIGURE_METHODS = ("lego", "lego_geometric", "dt", "offset_encoded", "span")
+FIGURE_METHODS = ("lego", "lego_paper", "dt", "offset_encoded", "span")
 
 
 def _uncached(cfg: Table1Config, ft_dir: Path) -> list[str]:
     """``style/method`` cells of LeGO variants whose D_T is neither shipped nor cached."""
     return [f"{s}/{m}" for m in cfg.methods if m.startswith("lego") for s in cfg.styles
-            if not (style_run(s, m.partition("_")[2] or "none", ft_dir, cfg.lego_dir) / "D_T.pt").is_file()]
+            if not (style_run(s, LEGO_VARIANT[m], ft_dir, cfg.lego_dir) / "D_T.pt").is_file()]
 
 
 def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = None, *, scheduler: str | None = None,

@@ -28,7 +28,7 @@ import torch
 from ..io import atomic_write_text
 from .gltf import Animation, ExportError, MeshExport, check_output_path, vertex_normals, write_gltf
 
-#: The demo's animation (``mi_lego.stylize.run_lego_demo``): jaw opening while smiling (left).
+#: The demo's animation (``mi_lego.lego.demo.run_lego_demo``): jaw opening while smiling (left).
 DEMO_CLIP = {"jawOpen": (0.0, 1.0), "mouthSmile_L": (0.0, 0.8)}
 #: Blend shapes that are used together (their pairwise error is reported).
 DEFAULT_PAIRS = (("jawOpen", "mouthSmile_L"), ("jawOpen", "mouthSmile_R"), ("mouthSmile_L", "mouthSmile_R"),
@@ -50,12 +50,12 @@ def _region_count(style) -> int:
 
 
 def resolve_style(style):
-    """A :class:`mi_lego.stylize.Style` from a name / run folder / checkpoint, or D_S for None."""
-    from ..stylize import Style, load_style
+    """A :class:`mi_lego.lego.stylize.Style` from a name / run folder / checkpoint, or D_S for None."""
+    from ..lego.stylize import Style, load_style
 
     if style is None:
         from ..nets import load_checkpoint
-        from ..train.finetune import DS_ASSET, resolve_ds_path
+        from ..lego.finetune import DS_ASSET, resolve_ds_path
 
         net, _ = load_checkpoint(resolve_ds_path(DS_ASSET))
         return Style(net.eval(), "D_S", {"region": "head"})
@@ -66,7 +66,7 @@ def resolve_template(tmpl, style, model) -> tuple[torch.Tensor, torch.Tensor, st
     """``(points, faces, topology)``: topology ``head`` / ``narrow`` when the template's vertices
     are the face model's (UVs apply), else None. A mesh-file template must have the style's
     vertex count (its vertices correspond to the style's topology)."""
-    from ..stylize import StyleError, TEMPLATES, template
+    from ..lego.stylize import StyleError, TEMPLATES, template
 
     kind = str(tmpl)
     if kind not in TEMPLATES:
@@ -93,7 +93,7 @@ def target_identity(target: str, model, encode: str = "auto", mage=None) -> tupl
     """``identity:N`` (sampled, sigma 0.8, as ``mi-lego animate``) or a mesh file (encoded as
     ``mi-lego stylize`` does). Returns ``(identity (1, n_id), how)``."""
     from ..mesh import MeshError
-    from ..stylize import fit_coefficients
+    from ..lego.fit import fit_coefficients
 
     target = str(target)
     if target.startswith("identity:"):
@@ -130,7 +130,7 @@ def build_rig(net, identity: torch.Tensor, pts: torch.Tensor, model, clip: Mappi
     """Evaluate D_T for the rig and its checks. Returns ``base`` (V, 3), ``targets`` (53, V, 3),
     ``names``, ``errors`` (the report's numbers), ``clip`` (weights per frame (K, 53)) and, with
     ``bake``, ``correctives`` (C, V, 3) with ``corrective_keys`` (their key frames)."""
-    from ..stylize import expression_sweep, stylize
+    from ..lego.stylize import expression_sweep, stylize
 
     names = list(model.expression_names)
     n = len(names)

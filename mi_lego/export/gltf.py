@@ -73,16 +73,11 @@ class MeshExport:
 
 
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, float32 (V, 3); (0, 0, 1) where undefined."""
-    v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.where(ln > 1e-20, n / np.maximum(ln, 1e-30), np.array([0.0, 0.0, 1.0]))
-    n = n.astype(np.float32)
+    """Area-weighted unit vertex normals, float32 (V, 3); (0, 0, 1) where undefined
+    (:func:`mi_lego.mesh.vertex_normals_np`, ``degenerate="up"``, renormalised in float32)."""
+    from ..mesh import vertex_normals_np
+
+    n = vertex_normals_np(verts, faces, degenerate="up").astype(np.float32)
     return n / np.linalg.norm(n, axis=1, keepdims=True)  # renormalise in float32 (validator: |n| = 1 +- 5e-4)
 
 

@@ -47,34 +47,20 @@ class SeamSplit:
 
 
 def read_obj_uv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(vt float64 (T, 2), faces int64 (F, 3), face_uv int64 (F, 3))`` of an OBJ, fan-triangulated
-    like :func:`mi_lego.face.convert.fan_triangulate`. Raises :class:`UVError` without UVs."""
-    vt: list[list[float]] = []
-    tris: list[tuple[int, int, int]] = []
-    ttris: list[tuple[int, int, int]] = []
-    n_v = 0
+    """``(vt float64 (T, 2), faces int64 (F, 3), face_uv int64 (F, 3))`` of an OBJ
+    (:func:`mi_lego.mesh.read_obj_file`), fan-triangulated like :func:`mi_lego.mesh.fan_triangulate`.
+    Raises :class:`UVError` without UVs."""
+    from ..mesh.io import fan_triangulate, read_obj_file
+
     try:
-        with open(path, "r") as f:
-            for line in f:
-                if line.startswith("v "):
-                    n_v += 1
-                elif line.startswith("vt "):
-                    vt.append([float(x) for x in line.split()[1:3]])
-                elif line.startswith("f "):
-                    toks = [t.split("/") for t in line.split()[1:]]
-                    if any(len(t) < 2 or not t[1] for t in toks):
-                        raise UVError(f"{path}: a face without texture indices (f v/vt ...); no UVs to export")
-                    v = [int(t[0]) - 1 if int(t[0]) > 0 else n_v + int(t[0]) for t in toks]
-                    t_ = [int(t[1]) - 1 if int(t[1]) > 0 else len(vt) + int(t[1]) for t in toks]
-                    for k in range(1, len(v) - 1):
-                        tris.append((v[0], v[k], v[k + 1]))
-                        ttris.append((t_[0], t_[k], t_[k + 1]))
+        obj = read_obj_file(path)
     except (OSError, ValueError, IndexError, UnicodeDecodeError) as e:
         raise UVError(f"{path}: cannot read UVs ({type(e).__name__}: {e})") from None
-    if not vt:
+    if any(-1 in c for c in obj.polygon_uvs):
+        raise UVError(f"{path}: a face without texture indices (f v/vt ...); no UVs to export")
+    if not len(obj.uvs):
         raise UVError(f"{path}: no texture coordinates (vt)")
-    return (np.asarray(vt, dtype=np.float64), np.asarray(tris, dtype=np.int64).reshape(-1, 3),
-            np.asarray(ttris, dtype=np.int64).reshape(-1, 3))
+    return obj.uvs, fan_triangulate(obj.polygons), fan_triangulate(obj.polygon_uvs)
 
 
 def split_seams(faces: np.ndarray, face_uv: np.ndarray, vt: np.ndarray, n_verts: int) -> SeamSplit:

@@ -12,11 +12,11 @@ import os
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 from ..errors import MiLegoError
+from ..resources import tools_dir
 
-TOOLS = Path(__file__).resolve().parents[2] / "tools" / "gltf"
+TOOLS = tools_dir("gltf")
 SCRIPT = TOOLS / "validate.mjs"
 INSTALL_HINT = "install it with `npm ci --omit=dev --prefix tools/gltf` (or scripts/install_web_tools.sh)"
 

@@ -25,36 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path
+from ..mesh.io import fan_triangulate, read_obj  # noqa: F401  (read_obj: re-exported by mi_lego.face)
 
 N_IDENTITY = 100
 REGION_SIZES = {"full": 26719, "head": 11248, "narrow": 6706}
-
-
-def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, list[list[int]]]:
-    """Vertex positions and polygons of an OBJ file, without any reordering.
-
-    Returns ``verts: float64 (V, 3)`` (OBJ units) and ``polygons``: a list of 0-based
-    vertex index lists (texture / normal indices dropped).
-    """
-    verts: list[list[float]] = []
-    polys: list[list[int]] = []
-    with open(path, "r") as f:
-        for lineno, line in enumerate(f, 1):
-            if line.startswith("v "):
-                verts.append([float(x) for x in line.split()[1:4]])
-            elif line.startswith("f "):
-                idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
-                if 0 in idx:
-                    raise ValueError(f"line {lineno}: face index 0; OBJ vertex indices start at 1")
-                n = len(verts)
-                polys.append([i - 1 if i > 0 else n + i for i in idx])
-    return np.asarray(verts, dtype=np.float64).reshape(-1, 3), polys
-
-
-def fan_triangulate(polys: list[list[int]]) -> np.ndarray:
-    """Triangles ``(p0, pk, pk+1)`` of every polygon: int64 (F, 3)."""
-    tris = [(p[0], p[k], p[k + 1]) for p in polys for k in range(1, len(p) - 1)]
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
 
 
 def _region_faces(faces: np.ndarray, n_verts: int) -> np.ndarray:

@@ -74,3 +74,39 @@ def random_exaggerations(verts: torch.Tensor, landmarks: torch.Tensor, groups: d
             vb = local_exaggeration(vb, centre, radius, amount)
         out.append(vb)
     return torch.stack(out)
+
+
+def radial_warp(verts: torch.Tensor, center: torch.Tensor, radius: float, scale: float = 0.0,
+                offset=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    """A smooth warp around one point, not a recipe edit: ``v + w(|v - c|) (scale (v - c) + offset)``.
+
+    Args:
+        verts: float32 (V, 3), normalised frame; center: float32 (3,) (e.g. a landmark's position).
+        radius: influence radius (normalised units; :func:`falloff`); scale: radial push
+            (0.1 = 10 % outward at the centre); offset: float (3,) translation at the centre.
+    Returns float32 (V, 3). The hand-made exemplar check of Table 1's method issue
+    (:data:`HAND_WARPS`) uses it: a mechanism other than :func:`mi_lego.lego.exemplars.sculpt`.
+    """
+    c = torch.as_tensor(center, dtype=verts.dtype)
+    w = falloff((verts - c).norm(dim=-1), radius)[:, None]
+    return verts + w * (scale * (verts - c) + torch.as_tensor(offset, dtype=verts.dtype))
+
+
+#: A "hand-sculpted" style: cheekbones pushed out and up-and-out-lifted outer eye corners, as
+#: (iBUG landmark, radius, scale, offset) radial warps (the x offsets point away from the midline).
+HAND_WARPS = ((1, 0.14, 0.105, (-0.03, 0.0, 0.0)), (15, 0.14, 0.105, (0.03, 0.0, 0.0)),
+              (36, 0.07, 0.0, (0.0, 0.015, 0.0)), (45, 0.07, 0.0, (0.0, 0.015, 0.0)))
+
+
+def hand_style(verts: torch.Tensor, landmarks: torch.Tensor, warps=HAND_WARPS) -> torch.Tensor:
+    """:data:`HAND_WARPS` applied to a face ``verts`` float32 (V, 3) with landmark vertex indices
+    ``landmarks`` int (68,): each warp centred at its landmark's position on *this* face."""
+    v = verts.clone()
+    centres = verts[landmarks]
+    for lm, r, s, off in warps:
+        c = centres[lm]
+        o = torch.tensor(off, dtype=verts.dtype)
+        if o[0] != 0:  # away from the midline whichever side the landmark is on
+            o[0] = abs(float(o[0])) * (1.0 if float(c[0]) > 0 else -1.0)
+        v = radial_warp(v, c, r, s, o)
+    return v

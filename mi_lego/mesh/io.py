@@ -1,7 +1,7 @@
 """Mesh files in and out, with one clear :class:`MeshError` for every bad input.
 
-OBJ is read by our own parser (:func:`mi_lego.face.convert.read_obj`): trimesh splits
-vertices at UV seams even with ``process=False`` (the ICT head's 26,719 vertices come
+OBJ is read and written by our own code (:func:`read_obj_file`, :func:`write_obj`): trimesh
+splits vertices at UV seams even with ``process=False`` (the ICT head's 26,719 vertices come
 back as 28,911), which would break vertex correspondence. PLY, OFF, STL and the rest go
 through trimesh with ``process=False`` (vertex order kept).
 """
@@ -27,6 +27,128 @@ ZERO_AREA_REL = 1e-14
 
 class MeshError(MiLegoError, ValueError):
     """A mesh file or array that cannot be used; the message names the file and the problem."""
+
+
+# -- OBJ ---------------------------------------------------------------------------------------
+@dataclass
+class ObjFile:
+    """The geometry of an OBJ file, in file order.
+
+    ``verts`` float64 (V, 3) (file units); ``polygons``: 0-based vertex index lists;
+    ``uvs`` float64 (T, 2) (``vt``) and ``normals`` float64 (N, 3) (``vn``), empty when absent;
+    ``polygon_uvs`` / ``polygon_normals``: per-corner 0-based ``vt`` / ``vn`` indices of every
+    polygon, -1 where a corner has none.
+    """
+
+    verts: np.ndarray
+    polygons: list[list[int]]
+    uvs: np.ndarray
+    normals: np.ndarray
+    polygon_uvs: list[list[int]]
+    polygon_normals: list[list[int]]
+
+
+def _obj_index(tok: str, n: int, lineno: int, what: str) -> int:
+    """A 1-based (or negative, relative) OBJ index -> 0-based; ``n`` items read so far."""
+    i = int(tok)
+    if i == 0:
+        raise ValueError(f"line {lineno}: {what} index 0; OBJ {what} indices start at 1")
+    return i - 1 if i > 0 else n + i
+
+
+def read_obj_file(path: str | os.PathLike) -> ObjFile:
+    """Parse an OBJ file without any reordering: ``v``, ``vt``, ``vn`` and ``f`` records.
+
+    Tokens may be separated by any whitespace (spaces or tabs). Face corners are ``v``,
+    ``v/vt``, ``v//vn`` or ``v/vt/vn``; negative indices count back from the records read so
+    far. Raises ``ValueError`` (index 0) or ``OSError`` / ``UnicodeDecodeError``.
+    """
+    verts: list[list[float]] = []
+    uvs: list[list[float]] = []
+    normals: list[list[float]] = []
+    polys: list[list[int]] = []
+    puv: list[list[int]] = []
+    pn: list[list[int]] = []
+    with open(path, "r") as f:
+        for lineno, line in enumerate(f, 1):
+            tok = line.split()
+            if not tok:
+                continue
+            key = tok[0]
+            if key == "v":
+                verts.append([float(x) for x in tok[1:4]])
+            elif key == "vt":
+                uvs.append([float(x) for x in tok[1:3]])
+            elif key == "vn":
+                normals.append([float(x) for x in tok[1:4]])
+            elif key == "f":
+                corners = [c.split("/") for c in tok[1:]]
+                polys.append([_obj_index(c[0], len(verts), lineno, "vertex") for c in corners])
+                puv.append([_obj_index(c[1], len(uvs), lineno, "texture") if len(c) > 1 and c[1] else -1
+                            for c in corners])
+                pn.append([_obj_index(c[2], len(normals), lineno, "normal") if len(c) > 2 and c[2] else -1
+                           for c in corners])
+    return ObjFile(np.asarray(verts, dtype=np.float64).reshape(-1, 3), polys,
+                   np.asarray(uvs, dtype=np.float64).reshape(-1, 2), np.asarray(normals, dtype=np.float64).reshape(-1, 3),
+                   puv, pn)
+
+
+def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, list[list[int]]]:
+    """Vertex positions and polygons of an OBJ file, without any reordering.
+
+    Returns ``verts: float64 (V, 3)`` (OBJ units) and ``polygons``: a list of 0-based
+    vertex index lists (texture / normal indices dropped; :func:`read_obj_file` keeps them).
+    """
+    obj = read_obj_file(path)
+    return obj.verts, obj.polygons
+
+
+def fan_triangulate(polys: list[list[int]]) -> np.ndarray:
+    """Triangles ``(p0, pk, pk+1)`` of every polygon: int64 (F, 3)."""
+    tris = [(p[0], p[k], p[k + 1]) for p in polys for k in range(1, len(p) - 1)]
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def write_obj(path: str | os.PathLike, verts, faces=None, *, uvs=None, face_uvs=None, normals=None,
+              fmt: str = "%.7g", header: str = "# written by mi-lego", preamble: tuple[str, ...] = ()) -> Path:
+    """Write an OBJ file atomically, vertices in the given order.
+
+    Args:
+        verts: float (V, 3); faces: int (F, 3) 0-based, or None (a point cloud).
+        uvs: float (T, 2) texture coordinates (``vt``), or None. Per vertex (T = V) unless
+            ``face_uvs`` int (F, 3) gives each corner's 0-based ``vt`` index.
+        normals: float (V, 3) per-vertex normals (``vn``, corner ``v//n`` / ``v/t/n``), or None.
+        fmt: printf format of every coordinate (default ``%.7g``).
+        header: first line; ``preamble``: lines after it (``mtllib``, ``usemtl``).
+    """
+    verts = _np(verts).astype(np.float64)
+    lines = [header, *preamble] if header else list(preamble)
+    uvs = None if uvs is None else _np(uvs).astype(np.float64).reshape(-1, 2)
+    normals = None if normals is None else _np(normals).astype(np.float64).reshape(-1, 3)
+    if normals is not None and len(normals) != len(verts):
+        raise MeshError(f"{path}: {len(normals)} normals for {len(verts)} vertices")
+    if uvs is not None and face_uvs is None and len(uvs) != len(verts):
+        raise MeshError(f"{path}: {len(uvs)} texture coordinates for {len(verts)} vertices (pass face_uvs)")
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as f:
+            if lines:
+                f.write("\n".join(lines) + "\n")
+            np.savetxt(f, verts, fmt=f"v {fmt} {fmt} {fmt}")
+            if uvs is not None:
+                np.savetxt(f, uvs, fmt=f"vt {fmt} {fmt}")
+            if normals is not None:
+                np.savetxt(f, normals, fmt=f"vn {fmt} {fmt} {fmt}")
+            if faces is not None:
+                fv = _np(faces).astype(np.int64).reshape(-1, 3) + 1
+                if uvs is None and normals is None:
+                    np.savetxt(f, fv, fmt="f %d %d %d")
+                else:
+                    ft = fv if face_uvs is None else _np(face_uvs).astype(np.int64).reshape(-1, 3) + 1
+                    cols = [fv] + ([ft] if uvs is not None else []) + ([fv] if normals is not None else [])
+                    corner = "%d/%d" if normals is None else ("%d/%d/%d" if uvs is not None else "%d//%d")
+                    rows = np.stack(cols, axis=2).reshape(len(fv), -1)
+                    np.savetxt(f, rows, fmt="f " + " ".join([corner] * 3))
+    return Path(path)
 
 
 @dataclass
@@ -94,8 +216,6 @@ def validate_mesh(verts, faces, name: str = "<array>", allow_degenerate: bool = 
 
 
 def _triangulate(polys: list[list[int]], notes: list[str]) -> np.ndarray:
-    from ..face.convert import fan_triangulate
-
     n_poly = sum(len(p) > 3 for p in polys)
     if any(len(p) < 3 for p in polys):
         raise MeshError("a face has fewer than 3 vertices")
@@ -119,8 +239,6 @@ def load_mesh(path: str | os.PathLike, allow_degenerate: bool = False) -> Mesh:
     suffix = path.suffix.lower()
     try:
         if suffix == ".obj":
-            from ..face.convert import read_obj
-
             verts, polys = read_obj(path)
             faces = _triangulate(polys, notes) if polys else None
         else:
@@ -154,11 +272,12 @@ def _load_trimesh(path: Path, notes: list[str]):
     return np.asarray(geom.vertices), (faces if len(faces) else None)
 
 
-def save_mesh(path: str | os.PathLike, verts, faces=None) -> Path:
+def save_mesh(path: str | os.PathLike, verts, faces=None, uvs=None, normals=None) -> Path:
     """Write ``verts`` (V, 3) and ``faces`` (F, 3) (or a point cloud) atomically.
 
-    OBJ is written by hand (``%.7g``, no reordering, no normals); other formats by trimesh.
-    Accepts numpy arrays or torch tensors.
+    OBJ is written by :func:`write_obj` (``%.7g``, no reordering; per-vertex ``uvs`` float
+    (V, 2) and ``normals`` float (V, 3) when given); other formats by trimesh (``uvs`` and
+    ``normals`` are OBJ only). Accepts numpy arrays or torch tensors.
     """
     path = Path(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
@@ -169,19 +288,15 @@ def save_mesh(path: str | os.PathLike, verts, faces=None) -> Path:
     verts = _np(verts).astype(np.float64)
     faces = None if faces is None else _np(faces).astype(np.int64)
     validate_mesh(verts, faces, str(path), allow_degenerate=True)
-    with atomic_path(path) as tmp:
-        if path.suffix.lower() == ".obj":
-            with open(tmp, "w") as f:
-                f.write("# written by mi-lego\n")
-                np.savetxt(f, verts, fmt="v %.7g %.7g %.7g")
-                if faces is not None:
-                    np.savetxt(f, faces + 1, fmt="f %d %d %d")
-        else:
-            import trimesh
+    if path.suffix.lower() == ".obj":
+        return write_obj(path, verts, faces, uvs=uvs, normals=normals)
+    if uvs is not None or normals is not None:
+        raise MeshError(f"{path}: texture coordinates and normals are written to .obj files only")
+    import trimesh
 
-            geom = (trimesh.PointCloud(verts) if faces is None
-                    else trimesh.Trimesh(verts, faces, process=False))
-            geom.export(str(tmp), file_type=path.suffix.lower().lstrip("."))
+    geom = trimesh.PointCloud(verts) if faces is None else trimesh.Trimesh(verts, faces, process=False)
+    with atomic_path(path) as tmp:
+        geom.export(str(tmp), file_type=path.suffix.lower().lstrip("."))
     return path
 
 

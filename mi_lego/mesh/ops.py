@@ -50,33 +50,6 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12)
     return out / out.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
-def sample_surface(verts: torch.Tensor, faces: torch.Tensor, n: int,
-                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Area-uniform random points on one mesh, as barycentric coordinates.
-
-    Args:
-        verts: float32 (V, 3) (the mesh whose areas weight the faces).
-        faces: int64 (F, 3).
-        n: number of points.
-        generator: a seeded ``torch.Generator`` for reproducible samples.
-    Returns:
-        ``face_idx: int64 (n,)`` and ``bary: float32 (n, 3)`` (non-negative, rows sum to 1).
-        Evaluate on any posed copy of the mesh with :func:`interpolate_barycentric`.
-    """
-    verts = torch.as_tensor(verts).detach()
-    if verts.ndim == 3:
-        verts = verts[0]
-    areas = face_areas(verts, faces)[0].to(torch.float64)
-    if not torch.isfinite(areas).all() or areas.sum() <= 0:
-        raise ValueError("sample_surface: mesh has no area (empty, degenerate or NaN)")
-    face_idx = torch.multinomial(areas, n, replacement=True, generator=generator)
-    u = torch.rand(n, 2, generator=generator, dtype=torch.float64)
-    # Square-root warp: uniform on the triangle (Osada et al. 2002).
-    su = u[:, 0].sqrt()
-    bary = torch.stack([1 - su, su * (1 - u[:, 1]), su * u[:, 1]], dim=1)
-    return face_idx, bary.to(torch.float32)
-
-
 def interpolate_barycentric(verts: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor,
                             bary: torch.Tensor) -> torch.Tensor:
     """Points ``sum_k bary[:, k] * verts[faces[face_idx, k]]``: ``(B, n, 3)``, differentiable."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .io import MeshError, validate_mesh
+from .sampling import sample_points
 
 REMESH_KINDS = ("loop1", "loop2", "simplify", "isotropic", "mask", "points")
 
@@ -90,16 +91,6 @@ def mask_crop(verts: np.ndarray, faces: np.ndarray, depth: float = 0.55, keep_la
             m = max(parts, key=lambda p: p.area)
     m.remove_unreferenced_vertices()
     return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int64)
-
-
-def sample_points(verts: np.ndarray, faces: np.ndarray, n: int = 5000, seed: int = 0) -> np.ndarray:
-    """``n`` area-uniform points on the surface: float32 (n, 3). Seeded."""
-    import trimesh
-
-    validate_mesh(verts, faces)
-    m = trimesh.Trimesh(np.asarray(verts, np.float64), np.asarray(faces), process=False)
-    pts, _ = trimesh.sample.sample_surface(m, int(n), seed=int(seed))
-    return np.asarray(pts, np.float32)
 
 
 def remesh(verts: np.ndarray, faces: np.ndarray, kind: str, **kw) -> tuple[np.ndarray, np.ndarray | None]:

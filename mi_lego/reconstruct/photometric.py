@@ -36,13 +36,11 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted smooth normals (V, 3) of ``verts`` (V, 3), differentiable."""
-    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
-    fn = torch.cross(b - a, c - a, dim=-1)
-    n = torch.zeros_like(verts)
-    for k in range(3):
-        n = n.index_add(0, faces[:, k], fn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    """Area-weighted smooth normals (V, 3) of ``verts`` (V, 3), differentiable
+    (:func:`mi_lego.mesh.vertex_normals` of one mesh)."""
+    from ..mesh import vertex_normals as batched
+
+    return batched(verts, faces)[0]
 
 
 @dataclass

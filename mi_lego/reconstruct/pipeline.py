@@ -127,19 +127,18 @@ def sun_in_face(cam, d_cam: np.ndarray) -> np.ndarray:
 
 def write_obj(path: Path, verts: np.ndarray, uvs, texture: str | None) -> None:
     """OBJ with ``v`` in template order, ``vt`` per UV-split vertex (u halved), ``f v/vt``."""
+    from ..mesh.io import write_obj
+
     uv = uvs.uv.astype(np.float64).copy()
     uv[:, 0] /= 2.0
-    lines = [f"# mi-lego reconstruct: ICT-FaceKit head, {len(verts)} vertices, normalised frame"]
+    preamble: tuple[str, ...] = ()
     if texture:
         mtl = path.with_suffix(".mtl")
         atomic_write_text(mtl, f"newmtl face\nKd 1 1 1\nmap_Kd {texture}\n")
-        lines += [f"mtllib {mtl.name}", "usemtl face"]
-    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
-    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
-    fv = uvs.source[uvs.faces] + 1
-    ft = uvs.faces + 1
-    lines += [f"f {a}/{d} {b}/{e} {c}/{g}" for (a, b, c), (d, e, g) in zip(fv.tolist(), ft.tolist())]
-    atomic_write_text(path, "\n".join(lines) + "\n")
+        preamble = (f"mtllib {mtl.name}", "usemtl face")
+    write_obj(path, verts, uvs.source[uvs.faces], uvs=uv, face_uvs=uvs.faces, fmt="%.6f",
+              header=f"# mi-lego reconstruct: ICT-FaceKit head, {len(verts)} vertices, normalised frame",
+              preamble=preamble)
 
 
 def write_albedo(path: Path, albedo_linear: np.ndarray) -> None:

@@ -30,14 +30,14 @@ def is_reconstruction(path) -> bool:
 
 
 def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp: int = 64) -> dict:
-    """Stylize the reconstruction in ``folder`` with ``style`` (:func:`mi_lego.stylize.load_style`);
+    """Stylize the reconstruction in ``folder`` with ``style`` (:func:`mi_lego.lego.stylize.load_style`);
     ``out``: a folder, or an ``.obj`` path (the other files go next to it)."""
     from PIL import Image
 
     from ..export.uv import ict_uvs
     from ..face import FaceModel
     from ..render.rig import read_rig
-    from ..stylize import stylize, template
+    from ..lego.stylize import stylize, template
     from .photometric import TEX_SHAPE, linear_to_srgb, srgb_to_linear, vertex_normals
     from .scene import PhotoScene
 

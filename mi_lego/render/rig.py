@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..resources import scenes_dir
 from .errors import RenderError
 
 
@@ -82,8 +83,8 @@ def _vec(text: str | None, what: str, path: Path) -> np.ndarray:
     return v
 
 
-#: The project's own rigs (``scenes/`` at the repository root).
-SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
+#: The project's own rigs (:func:`mi_lego.resources.scenes_dir`).
+SCENES_DIR = scenes_dir()
 
 
 def resolve_rig_path(path: str | Path) -> Path:
@@ -162,10 +163,10 @@ def read_rig(path: str | Path) -> Rig:
 # -- placement -------------------------------------------------------------------------
 
 def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues rotation of vector ``v`` about unit ``axis`` by ``angle`` radians."""
-    axis = axis / np.linalg.norm(axis)
-    c, s = math.cos(angle), math.sin(angle)
-    return v * c + np.cross(axis, v) * s + axis * np.dot(axis, v) * (1 - c)
+    """Rotation of vector ``v`` about ``axis`` (normalised here) by ``angle`` radians (scipy's ``Rotation``)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle).apply(v)
 
 
 def orbit(offset: np.ndarray, up: np.ndarray, azimuth: float, elevation: float) -> np.ndarray:

@@ -5,17 +5,16 @@ the face model, sample query points on the neutral template (SIMS / hybrid / ver
 targets at the same barycentric points of the posed faces, and minimise
 ``loss_weight * MSE`` in the normalised frame.
 
-Outputs in ``out_dir``: ``config.resolved.toml`` (config, seed, versions, machine),
-``ckpt_last.pt`` (weights + optimizer + RNG, written atomically every ``ckpt_every``
-steps), ``model.pt`` (weights + config only, at the end), ``log.jsonl`` and
-``metrics.json``. Data depend only on (seed, step) and the learning rate only on the step,
+Outputs in ``out_dir`` (the run scaffold :class:`mi_lego.train.run.TrainingRun`):
+``config.resolved.toml`` (config, seed, versions, machine), ``ckpt_last.pt`` (weights +
+optimizer + RNG, written atomically every ``ckpt_every`` steps), ``model.pt`` (weights +
+config only, at the end), ``log.jsonl`` and ``metrics.json``. Data depend only on (seed, step) and the learning rate only on the step,
 so ``resume=True`` continues bit-for-bit (same thread count assumed).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,8 @@ import torch
 from ..config import ConfigError, to_dict, write_resolved
 from ..errors import RESUME_HINT, checkpoint_content
 from ..io import atomic_write_text
-from ..nets import NetConfig, SurfaceDeformationNet, read_checkpoint, rng_state, save_checkpoint, set_rng_state
+from ..nets import NetConfig, SurfaceDeformationNet, read_checkpoint, rng_state, set_rng_state
+from .run import TrainingRun, check_same_trajectory, cosine_lr, read_jsonl
 from .sampling import SAMPLING_MODES, query_points, sample_coefficients
 
 
@@ -84,13 +84,7 @@ def learning_rate(cfg: PretrainConfig, step: int) -> float:
     first updates move every weight by about ``lr`` whatever its gradient, which undoes a good
     initialisation (measured: loss 0.013 -> 1.6 in 10 steps at lr 2e-5 after ``linear_basis``).
     """
-    t = min(1.0, step / max(1, cfg.steps))
-    lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t))
-    return lr * min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else lr
-
-
-def _trajectory_config(cfg: PretrainConfig) -> dict:
-    return {k: v for k, v in to_dict(cfg).items() if k not in _RESUME_FREE}
+    return cosine_lr(cfg.lr, cfg.lr_final, step, cfg.steps, cfg.warmup_steps)
 
 
 def train_step(net, opt, face, cfg: PretrainConfig, step: int) -> float:
@@ -128,8 +122,8 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
     from ..face import FaceModel
 
     cfg.validate()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    run = TrainingRun(out_dir, "ckpt_last.pt", "pretrain", cfg.progress)
+    out = run.out
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     face = face if face is not None else FaceModel(cfg.region)
@@ -140,20 +134,18 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
     net = SurfaceDeformationNet(cfg.net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     start, wall_before = 0, 0.0
-    ckpt_path, init_ckpt = out / "ckpt_last.pt", out / "init_ckpt.pt"
+    ckpt_path, init_ckpt = run.checkpoint_path, out / "init_ckpt.pt"
     # a run killed during the linear-basis init has no ckpt_last.pt yet: --resume continues the init
     init_resume = resume and not ckpt_path.is_file() and cfg.init == "linear_basis" and init_ckpt.is_file()
     if resume and not init_resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"--resume: {ckpt_path} not found")
-        ck = read_checkpoint(ckpt_path, RESUME_HINT, resume=True)
+        ck = run.resume_checkpoint()
         with checkpoint_content(ckpt_path, RESUME_HINT):
             _check_same_trajectory(ck["meta"]["config"], cfg)
             net.load_state_dict(ck["state_dict"])
             opt.load_state_dict(ck["resume"]["optimizer"])
             set_rng_state(ck["resume"]["rng"])
             start, wall_before = int(ck["step"]), float(ck["meta"].get("wall_s", 0.0))
-        _truncate_log(out / "log.jsonl", start)
+        run.keep_log(lambda r: r["step"] <= start)  # steps logged after the checkpoint are redone
     if init_resume:
         with checkpoint_content(init_ckpt, RESUME_HINT):
             _check_same_trajectory(read_checkpoint(init_ckpt, RESUME_HINT, resume=True)["meta"]["config"], cfg)
@@ -171,48 +163,39 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
                                        fit_sampling=cfg.init_sampling)
         wall_before = init_stats["wall_s"]
 
-    def save(step: int, wall: float, path: Path = ckpt_path, with_resume: bool = True):
+    def save(step: int, wall: float, path: str | None = None, with_resume: bool = True):
         meta = {"config": to_dict(cfg), "wall_s": wall, "kind": "D_S", "region": cfg.region}
         res = {"optimizer": opt.state_dict(), "rng": rng_state()} if with_resume else None
-        save_checkpoint(path, net, step=step, meta=meta, resume=res)
+        run.save(net, step, meta, res, path)
 
     if init_stats is not None:  # a killed run resumes after the init, not before it
         save(0, wall_before)
-        save(0, wall_before, out / "init.pt", with_resume=False)  # stage 1 alone, for comparisons
+        save(0, wall_before, "init.pt", with_resume=False)  # stage 1 alone, for comparisons
         init_ckpt.unlink(missing_ok=True)  # superseded by ckpt_last.pt
         atomic_write_text(out / "init.json", json.dumps(init_stats, indent=2))
 
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, dynamic_ncols=True, desc="pretrain")
-    log = (out / "log.jsonl").open("a")
     loss = None  # no SGD step run (steps = 0, or a resume at the end)
-    step = start
-    try:
+    with run:
+        run.start(cfg.steps, start)
         net.train()
         for step in range(start, cfg.steps):
             ts = time.perf_counter()
             loss = train_step(net, opt, face, cfg, step)
             dt = time.perf_counter() - ts
             done = step + 1
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4g}", s_per_it=f"{dt:.2f}", refresh=False)
+            run.tick(loss=loss, s_per_it=f"{dt:.2f}")
             if done % cfg.log_every == 0 or done == cfg.steps:
-                log.write(json.dumps({"step": done, "loss": loss, "lr": learning_rate(cfg, step), "step_s": dt,
-                                      "wall_s": wall_before + time.perf_counter() - t0}) + "\n")
-                log.flush()
+                run.log({"step": done, "loss": loss, "lr": learning_rate(cfg, step), "step_s": dt,
+                         "wall_s": wall_before + time.perf_counter() - t0})
             if done % cfg.ckpt_every == 0 or done == cfg.steps:
                 save(done, wall_before + time.perf_counter() - t0)
             if callback is not None:
                 callback(done, loss)
-    finally:
-        bar.close()
-        log.close()
     wall = wall_before + time.perf_counter() - t0
-    save(cfg.steps, wall, out / "model.pt", with_resume=False)
+    save(cfg.steps, wall, "model.pt", with_resume=False)
     if loss is None:  # a resume of a finished run: keep its last logged loss
-        loss = next((r["loss"] for r in reversed(read_log(out / "log.jsonl")) if "loss" in r), None)
+        loss = run.last_logged("loss")
     summary = {"steps": cfg.steps, "final_loss": loss, "wall_s": wall, "sampling": cfg.sampling,
                "n_query_points": _n_points(cfg, face), "resumed_from_step": start,
                "n_params": sum(p.numel() for p in net.parameters())}
@@ -225,15 +208,7 @@ def run_pretrain(cfg: PretrainConfig, out_dir: str | Path, resume: bool = False,
 
 
 def _check_same_trajectory(saved_config: dict, cfg: PretrainConfig) -> None:
-    # Keys added to the config since the checkpoint was written take their defaults
-    # (new fields default to the old behaviour).
-    defaults = _trajectory_config(PretrainConfig())
-    saved = {**defaults, **{k: v for k, v in saved_config.items() if k not in _RESUME_FREE}}
-    saved["net"] = {**defaults["net"], **saved["net"]}
-    now = _trajectory_config(cfg)
-    if saved != now:
-        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        raise ConfigError(f"--resume: config differs from the checkpoint's in {diff}")
+    check_same_trajectory(saved_config, to_dict(cfg), _RESUME_FREE, defaults=to_dict(PretrainConfig()))
 
 
 def _coefficient_sampling(cfg: PretrainConfig) -> dict:
@@ -241,24 +216,8 @@ def _coefficient_sampling(cfg: PretrainConfig) -> dict:
             "strong_fraction": cfg.strong_fraction}
 
 
-def read_log(path: Path) -> list[dict]:
-    """The records of ``log.jsonl``; a torn last line (a run killed while writing it) is dropped."""
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()] if path.is_file() else []
-    out = []
-    for i, ln in enumerate(lines):
-        try:
-            out.append(json.loads(ln))
-        except json.JSONDecodeError:
-            if i < len(lines) - 1:
-                raise ConfigError(f"{path}, line {i + 1}: not JSON; delete the file to resume without it") from None
-    return out
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    # A killed run may have logged steps after its last checkpoint; they are redone.
-    if path.is_file():
-        keep = [r for r in read_log(path) if r["step"] <= step]
-        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in keep))
+#: The records of ``log.jsonl`` (a torn last line dropped): :func:`mi_lego.train.run.read_jsonl`.
+read_log = read_jsonl
 
 
 def _n_points(cfg: PretrainConfig, face) -> int:

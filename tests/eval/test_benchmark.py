@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mi_lego.eval import benchmark as B
-from mi_lego.styles import ExemplarError
+from mi_lego.lego.exemplars import ExemplarError
 from tests.conftest import face_model
 
 
@@ -16,7 +16,7 @@ def model():
 
 
 def test_eight_styles_each_move_the_face_outside_the_identity_span(model):
-    from mi_lego.styles import ensure_style
+    from mi_lego.lego.exemplars import ensure_style
 
     assert len(B.STYLES) == 8 and len(set(B.STYLES)) == 8
     for s in B.STYLES:

@@ -10,9 +10,9 @@ import torch
 from mi_lego.eval.deformation_transfer import (deformation_gradients, deformation_transfer, dt_markers,
                                                triangle_correspondence)
 from mi_lego.face.model import FACE_SURFACE_VERTS
-from mi_lego.fit import _closest_on_mesh
+from mi_lego.mesh.registration import closest_points
 from mi_lego.mesh import MeshError, loop_subdivide
-from mi_lego.styles import STYLE_ROOT, ensure_style, read_recipe, sculpt
+from mi_lego.lego.exemplars import STYLE_ROOT, ensure_style, read_recipe, sculpt
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_loop_subdivided_target(markers):
     t0 = time.perf_counter()
     out = deformation_transfer(ms, f, mt, v2, f2, markers, markers, registered_src=ms)
     dt = time.perf_counter() - t0
-    _, fi, bary = _closest_on_mesh(ms, v2, f2)  # M_S's vertices on the subdivided surface
+    _, fi, bary = closest_points(ms, v2, f2)  # M_S's vertices on the subdivided surface
 
     def at(x):
         return np.einsum("nk,nkd->nd", bary, np.asarray(x, np.float64)[f2[fi]])

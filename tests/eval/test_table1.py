@@ -16,7 +16,8 @@ from mi_lego.batch import run_tasks
 
 
 def tiny() -> T.Table1Config:
-    return T.Table1Config(styles=["big_eyes"], methods=["lego", "dt", "offset_encoded", "offset_true", "span"],
+    return T.Table1Config(styles=["big_eyes"], methods=["lego", "lego_no-detail", "dt", "offset_encoded", "offset_true",
+                                                        "span"],
                           forms=["original", "simplified"], n_identities=2, expressive=False, dlib=False,
                           encoder_scores=False, expression_identities=1)
 
@@ -40,6 +41,13 @@ def test_judges_rank_the_methods_sensibly(sync_table):
     assert sync_table["cells"]["big_eyes"]["offset_true"]["all"]["n"] == 2
     e = sync_table["expression"]["big_eyes"]["lego"]
     assert e["ratio_min"] > 0 and len(e["lip_gap"]) == 3
+    # the shipped pipeline keeps the target's surface: the same style displacement as D_T(c) alone,
+    # a GT error that is the style error only on the original topology, and a closer surface on both
+    lego, plain = s["lego"], s["lego_no-detail"]
+    assert abs(lego["all"]["style_fraction"] - plain["all"]["style_fraction"]) < 1e-4
+    assert lego["original"]["face_mean"] < 0.3 * plain["original"]["face_mean"]
+    for g in ("original", "simplified"):
+        assert lego[g]["surface_mean"] < 0.5 * plain[g]["surface_mean"], g
 
 
 def _kill_one_worker_after(out, n_records: int, done: list) -> None:
@@ -79,7 +87,8 @@ def test_a_failed_encoding_loses_that_target_only(tmp_path, monkeypatch):
     cfg = tiny()
     cfg.methods = ["offset_encoded"]
     cfg.forms = ["original"]
-    import mi_lego.stylize as S  # task_encode imports fit_coefficients from here at call time
+    import mi_lego.lego.fit as S  # task_encode imports fit_coefficients from here at call time
+    from mi_lego.lego.stylize import StyleError
 
     calls = {"n": 0}
     orig = S.fit_coefficients
@@ -87,7 +96,7 @@ def test_a_failed_encoding_loses_that_target_only(tmp_path, monkeypatch):
     def flaky(target, model, config=None, method="fit", mage=None):
         calls["n"] += 1
         if calls["n"] == 1:
-            raise S.StyleError("this target cannot be encoded")
+            raise StyleError("this target cannot be encoded")
         return orig(target, model, config, method, mage)
 
     monkeypatch.setattr(S, "fit_coefficients", flaky)

@@ -18,9 +18,28 @@ def model():
     return face_model("head")
 
 
+def nonlinear_style():
+    """big_eyes with its FiLM read-out perturbed, named ``big_eyes``: a D_T whose expressions are
+    *not* linear, so the export has something to bake. (The shipped D_T are exactly linear in the
+    expression, D_T - D_S being one field: their morph targets are exact and need no bake.)"""
+    import copy
+
+    import torch
+
+    from mi_lego.lego.stylize import Style, load_style
+
+    st = load_style("big_eyes")
+    net = copy.deepcopy(st.net)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        w = net.deform.film[2].weight
+        w.add_(0.02 * torch.randn(w.shape, generator=g))
+    return Style(net.eval(), "big_eyes", dict(st.meta), st.path)
+
+
 @pytest.fixture(scope="session")
 def exports(tmp_path_factory, model):
-    """``glb``: big_eyes on identity:0, head template, the demo clip, baked; ``gltf``: D_S (no
+    """``glb``: big_eyes (:func:`nonlinear_style`) on identity:0, head template, the demo clip, baked; ``gltf``: D_S (no
     style), albedo texture, no clip, no pairs; their reports."""
     from PIL import Image
 
@@ -29,9 +48,11 @@ def exports(tmp_path_factory, model):
     d = tmp_path_factory.mktemp("export")
     rng = np.random.default_rng(0)
     Image.fromarray(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(d / "albedo.png")
-    rep = export_face(d / "big_eyes.glb", "big_eyes", "identity:0", bake=True, model=model)
+    style = nonlinear_style()
+    rep = export_face(d / "big_eyes.glb", style, "identity:0", bake=True, model=model)
     rep2 = export_face(d / "plain.gltf", None, "identity:1", albedo=d / "albedo.png", clip=None, pairs=(), model=model)
     return {"dir": d, "glb": d / "big_eyes.glb", "gltf": d / "plain.gltf", "report": rep, "report_gltf": rep2,
+            "style": style,
             "albedo": d / "albedo.png"}
 
 

@@ -52,7 +52,7 @@ def test_validator_reports_no_errors_or_warnings(exports):
 
 def test_round_trip_vertices_faces_uvs_targets(exports, model):
     from mi_lego.face.model import FaceModel  # noqa: F401
-    from mi_lego.stylize import load_style, stylize
+    from mi_lego.lego.stylize import stylize
 
     g, arr = _load(exports["glb"])
     prim = g.meshes[0].primitives[0]
@@ -66,7 +66,7 @@ def test_round_trip_vertices_faces_uvs_targets(exports, model):
     uv = arr(prim.attributes.TEXCOORD_0)
     np.testing.assert_allclose(uv[faces.ravel()], (vt[ttris.ravel()] * [1, -1] + [0, 1]), atol=1e-6)
     # positions / targets: D_T at the rest pose and D_T(e_k) - D_T(0)
-    style = load_style("big_eyes")
+    style = exports["style"]
     ident = model.sample_identity(1, 0, 0.8)
     names = g.meshes[0].extras["targetNames"]
     assert names[:53] == list(model.expression_names)

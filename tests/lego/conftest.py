@@ -19,7 +19,7 @@ def tiny_ds(seed: int = 0):
 
 
 def tiny_encoder():
-    from mi_lego.encoders.embedded import EmbeddedEncoder, RenderEncoderNet
+    from mi_lego.image_encoders.embedded import EmbeddedEncoder, RenderEncoderNet
 
     torch.manual_seed(0)
     enc = EmbeddedEncoder(RenderEncoderNet(dim=16, widths=(8, 8), size=32), name="tiny")
@@ -41,7 +41,7 @@ def face():
 @pytest.fixture(scope="session")
 def exemplar(face, tmp_path_factory):
     """The big_eyes style regenerated into a temp folder."""
-    from mi_lego.styles import STYLE_ROOT, sculpt_recipe
+    from mi_lego.lego.exemplars import STYLE_ROOT, sculpt_recipe
 
     return sculpt_recipe(STYLE_ROOT / "big_eyes" / "recipe.toml", tmp_path_factory.mktemp("big_eyes"), face)
 

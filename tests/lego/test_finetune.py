@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mi_lego.nets import read_checkpoint
-from mi_lego.train.finetune import FinetuneConfig, finetune, make_dt
+from mi_lego.lego.finetune import FinetuneConfig, finetune, make_dt
 
 
 def _cfg(**kw):
@@ -60,7 +60,7 @@ def test_bad_config_is_one_clear_error():
 
 
 def test_gradient_smoother_keeps_values_and_damps_high_frequencies(face):
-    from mi_lego.train.finetune import GradientSmoother
+    from mi_lego.lego.finetune import GradientSmoother
 
     sm = GradientSmoother(face.faces, face.n_verts, lam=10.0)
     v = face.neutral[None].clone().requires_grad_(True)
@@ -87,3 +87,57 @@ def test_dlib_identity_term_is_logged_and_differentiable(face, exemplar, tmp_pat
     assert m["id_alignment_fallbacks"] == 0
     with pytest.raises(Exception, match="id_res"):
         FinetuneConfig(w_id=1.0, id_res=64).validate()
+
+
+def test_one_step_by_parts_is_the_first_iteration_of_a_run(face, exemplar, tmp_path, make_ds, encoder):
+    """setup / step / finish: one step moves D_T's deformation net only, logs one row and writes
+    no final file; finishing it gives the same D_T as a one-iteration finetune()."""
+    from mi_lego.lego.finetune import finish, setup, step
+
+    torch.set_num_threads(1)
+    cfg = _cfg(iterations=1, single_view=True, ckpt_every=0)
+    ft = setup(cfg, tmp_path / "parts", ds=make_ds(), encoder=encoder, model=face, exemplar=exemplar)
+    assert ft.step0 == 0 and ft.e_s.shape == ft.e_t.shape == (1, 1, encoder.dim)
+    before = {k: v.clone() for k, v in ft.dt.state_dict().items()}
+    assert all(torch.equal(before[k], v) for k, v in ft.ds.state_dict().items())  # D_T starts as D_S
+    terms = step(ft, 0)
+    assert set(terms) == {"vert", "clip", "in", "across", "style"} and all(v >= 0 for v in terms.values())
+    moved = {k for k, v in ft.dt.state_dict().items() if not torch.equal(v, before[k])}
+    assert moved and all(k.startswith("deform.") for k in moved)
+    rows = [json.loads(x) for x in (tmp_path / "parts" / "log.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["step"] == 0 and rows[0]["vert"] == pytest.approx(terms["vert"])
+    assert not (tmp_path / "parts" / "D_T.pt").exists() and not (tmp_path / "parts" / "checkpoint.pt").exists()
+    m = finish(ft)
+    assert m["iterations"] == 1 and m["last"] == terms and (tmp_path / "parts" / "D_T.pt").is_file()
+    # bit for bit without renders (Dr.Jit's gradient scatter-adds are not order-deterministic)
+    geo = _cfg(iterations=1, skip_renders=True, w_clip=0.0, w_in=0.0, w_across=0.0, ckpt_every=0)
+    ft = setup(geo, tmp_path / "geo_parts", ds=make_ds(), model=face, exemplar=exemplar)
+    terms = step(ft, 0)
+    finish(ft)
+    whole = finetune(geo, tmp_path / "geo_whole", ds=make_ds(), model=face, exemplar=exemplar)
+    a, b = (read_checkpoint(tmp_path / d / "D_T.pt")["state_dict"] for d in ("geo_parts", "geo_whole"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert whole["last"] == terms and set(terms) == {"vert", "style"}
+
+
+def test_divergence_guard_stops_a_wrecking_run_and_force_goes_on(face, exemplar, tmp_path, make_ds, encoder):
+    """A learning rate that wrecks D_T: the guard stops after its warm-up with one clear error and
+    keeps the checkpoint; force = true warns once and finishes."""
+    from mi_lego.lego.finetune import FinetuneDiverged
+
+    torch.set_num_threads(1)
+    kw = dict(iterations=8, lr=0.05, w_clip=0.0, w_in=0.0, w_across=0.0, w_style=0.0, single_view=True,
+              guard_warmup=2)
+    with pytest.raises(FinetuneDiverged, match=r"stopped at iteration \d: .*--force") as e:
+        finetune(_cfg(**kw), tmp_path / "a", ds=make_ds(), encoder=encoder, model=face, exemplar=exemplar)
+    stopped = int(str(e.value).split("iteration ")[1].split(":")[0])
+    assert 3 <= stopped < 8
+    assert read_checkpoint(tmp_path / "a" / "checkpoint.pt")["step"] == stopped
+    assert not (tmp_path / "a" / "D_T.pt").exists()
+    with pytest.warns(RuntimeWarning, match="force = true"):
+        m = finetune(_cfg(force=True, **kw), tmp_path / "b", ds=make_ds(), encoder=encoder, model=face,
+                     exemplar=exemplar)
+    assert m["iterations"] == 8 and m["vert_rmse_dt"] > m["vert_rmse_ds"]
+    # a healthy run (the test above's settings) never trips it
+    finetune(_cfg(iterations=8, w_clip=0.0, w_in=0.0, w_across=0.0, w_style=0.0, single_view=True, guard_warmup=2),
+             tmp_path / "c", ds=make_ds(), encoder=encoder, model=face, exemplar=exemplar)

@@ -1,21 +1,9 @@
-"""The optimisation fit: similarity alignment and coefficient recovery across topologies."""
+"""Target fitting: coefficient recovery across topologies (the alignment: tests/mesh/test_registration.py)."""
 
 import numpy as np
 import torch
 
-from mi_lego.fit import FitConfig, fit_target, umeyama
-
-
-def test_umeyama_recovers_a_similarity():
-    rng = np.random.default_rng(0)
-    src = rng.normal(size=(50, 3))
-    a = 0.3
-    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-    dst = 1.3 * src @ R.T + [0.1, -0.2, 0.3]
-    R2, t2, s2 = umeyama(src, dst)
-    np.testing.assert_allclose(R2, R, atol=1e-10)
-    np.testing.assert_allclose(t2, [0.1, -0.2, 0.3], atol=1e-10)
-    assert abs(s2 - 1.3) < 1e-10
+from mi_lego.lego.fit import FitConfig, fit_target
 
 
 def test_fit_recovers_coefficients_from_loop_subdivided_sample(face):

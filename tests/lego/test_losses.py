@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from mi_lego import losses as L
+from mi_lego.lego import losses as L
 
 
 def _emb(*shape, seed=0):

@@ -1,11 +1,11 @@
-"""Inference: style blending (eq. 10), animation, templates, the CLI surface."""
+"""Inference: style blending (eq. 10), animation, templates, the exemplar / stylize commands."""
 
 
 import numpy as np
 import pytest
 import torch
 
-from mi_lego.stylize import (Style, animate, blend_styles, expression_sweep, interpolate, parse_ranges,
+from mi_lego.lego.stylize import (Style, animate, blend_styles, expression_sweep, interpolate, parse_ranges,
                              stylize, template)
 
 
@@ -64,10 +64,20 @@ def test_interpolate_writes_blends_and_strip(face, tmp_path, make_ds):
     assert (tmp_path / "strip.png").is_file() and (tmp_path / "alpha_0.50.obj").is_file()
 
 
-def test_templates(face):
+def test_templates(face, tmp_path):
+    from mi_lego.mesh import save_mesh
+
+    p, f = template("head", face)
+    assert torch.equal(p, face.neutral) and torch.equal(f, face.faces)
     p, f = template("loop1", face)
-    assert torch.allclose(p[:10], p[:10])  # loads
-    assert p.shape[0] > face.n_verts and f.shape[0] == 4 * face.faces.shape[0]
+    V, F = face.n_verts, face.faces.shape[0]
+    edges = {tuple(sorted(e)) for t in face.faces.tolist() for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    assert p.shape == (V + len(edges), 3) and f.shape == (4 * F, 3)  # one new vertex per edge, 4 triangles per one
+    shift = (p[:V] - face.neutral).norm(dim=1)  # Loop's smoothing moves the original vertices (same indices) a little
+    assert 0 < float(shift.max()) < 0.02 and float(shift.median()) < 0.002
+    save_mesh(tmp_path / "t.obj", face.neutral[:100], face.faces[(face.faces < 100).all(1)])
+    p, f = template(tmp_path / "t.obj", face)
+    assert p.shape == (100, 3) and torch.allclose(p, face.neutral[:100], atol=1e-6)
     with pytest.raises(Exception, match="template"):
         template("nonsense", face)
 

@@ -1,4 +1,4 @@
-"""L_transfer (mi_lego.losses.TransferLoss): Deformation Transfer of the exemplar onto sampled faces."""
+"""L_transfer (mi_lego.lego.losses.TransferLoss): Deformation Transfer of the exemplar onto sampled faces."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mi_lego import losses as L
+from mi_lego.lego import losses as L
 
 
 def _grid(n=7, seed=0, scale=1.0):
@@ -85,7 +85,7 @@ def test_bad_settings_are_errors():
 
 def test_finetune_config_validates_the_transfer_fields():
     from mi_lego.config import ConfigError
-    from mi_lego.train.finetune import FinetuneConfig
+    from mi_lego.lego.finetune import FinetuneConfig
 
     FinetuneConfig().validate()                         # off by default
     assert FinetuneConfig().w_transfer == 0 and not FinetuneConfig().skip_renders
@@ -99,7 +99,7 @@ def test_finetune_config_validates_the_transfer_fields():
 
 @pytest.mark.parametrize("kind", ["energy", "solve"])
 def test_tiny_geometric_finetune_runs(face, exemplar, tmp_path, make_ds, kind):
-    from mi_lego.train.finetune import FinetuneConfig, finetune
+    from mi_lego.lego.finetune import FinetuneConfig, finetune
 
     torch.set_num_threads(1)
     cfg = FinetuneConfig(iterations=3, batch_size=2, lr=1e-4, ckpt_every=1, sheet_every=0, sheet_res=24,
@@ -125,7 +125,7 @@ def _linear_ds(make_ds, seed=0):
 
 
 def test_widen_net_keeps_the_outputs(make_ds):
-    from mi_lego.train.finetune import widen_net
+    from mi_lego.lego.finetune import widen_net
 
     ds = _linear_ds(make_ds)
     with torch.no_grad():
@@ -139,7 +139,7 @@ def test_widen_net_keeps_the_outputs(make_ds):
 
 
 def test_linear_transfer_is_the_exact_expectation_of_the_offset_error(make_ds):
-    from mi_lego.train.finetune import widen_net
+    from mi_lego.lego.finetune import widen_net
 
     ds = _linear_ds(make_ds)
     ms, mt, faces = _pair()
@@ -161,7 +161,7 @@ def test_linear_transfer_is_the_exact_expectation_of_the_offset_error(make_ds):
 
 
 def test_tiny_linear_finetune_runs_and_keeps_expressions(face, exemplar, tmp_path, make_ds):
-    from mi_lego.train.finetune import FinetuneConfig, finetune
+    from mi_lego.lego.finetune import FinetuneConfig, finetune
 
     torch.set_num_threads(1)
     ds = _linear_ds(make_ds)

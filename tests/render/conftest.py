@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +12,6 @@ from mi_lego.testing import drjit_reset, render_matches  # noqa: F401  (fixtures
 ROOT = Path(__file__).resolve().parents[2]
 SCENES = ROOT / "scenes"
 REFS = Path(__file__).resolve().parent / "refs"
-sys.path.insert(0, str(ROOT / "scripts"))  # make_render_refs: the reference cases
 
 # failing Z-tests write their EXRs here (absolute: some tests chdir into temporary folders)
 os.environ.setdefault("MI_LEGO_RENDER_FAILURES", str(ROOT / "tests" / "_render_failures"))
@@ -40,7 +38,7 @@ def narrow_face():
 def sphere():
     """642-vertex icosphere (radius 0.3 at the level-0 target): verts float32 (1, V, 3), faces int64."""
     import torch
-    from make_render_refs import icosphere
+    from mi_lego.testing import icosphere
 
     v, f = icosphere(3)
     return torch.from_numpy(v)[None], f
@@ -50,7 +48,7 @@ def sphere():
 def small_sphere():
     """162-vertex icosphere for gradient tests."""
     import torch
-    from make_render_refs import icosphere
+    from mi_lego.testing import icosphere
 
     v, f = icosphere(2)
     return torch.from_numpy(v)[None], f

@@ -14,9 +14,8 @@ SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 @pytest.fixture(scope="module")
 def sphere_objs(tmp_path_factory):
-    from make_render_refs import icosphere
-
     from mi_lego.mesh import save_mesh
+    from mi_lego.testing import icosphere
 
     d = tmp_path_factory.mktemp("meshes")
     v, f = icosphere(2)

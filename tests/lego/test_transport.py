@@ -1,0 +1,122 @@
+"""mi_lego.lego.transport: the target's own surface carried onto its stylized face."""
+
+import numpy as np
+import pytest
+import torch
+
+from mi_lego.lego.transport import carry_detail, same_topology, skin_mask, with_detail
+
+
+def _point_surface_distance(p, v, f):
+    import igl
+
+    return np.sqrt(igl.point_mesh_squared_distance(np.asarray(p, np.float64), np.asarray(v, np.float64),
+                                                   np.asarray(f, np.int64))[0])
+
+
+@pytest.fixture(scope="module")
+def faces_and_target(head_model):
+    """A sampled identity (the 'fit') and a target that differs from it by a smooth bump off the
+    model's span, given as a Loop-subdivided mesh (another topology)."""
+    from mi_lego.mesh import loop_subdivide
+
+    m = head_model
+    with torch.no_grad():
+        base = m(m.sample_identity(1, 11, 0.8))[0]
+    v = base.numpy().astype(np.float64)
+    c = v[m.landmarks[30].item()]                                 # nose tip
+    w = np.clip(1 - (np.linalg.norm(v - c, axis=1) / 0.15) ** 2, 0, None) ** 2
+    target = v + 0.01 * w[:, None] * np.array([0.0, 0.0, 1.0])   # 0.5 % of the 2.0 diagonal at the tip
+    tv, tf = loop_subdivide(target.astype(np.float32), m.faces.numpy(), 1)
+    return m, base, target, tv, tf
+
+
+def test_same_topology_is_exact(head_model, faces_and_target):
+    m, base, target, _, _ = faces_and_target
+    styl = base + 0.003
+    assert same_topology(target, m.faces.numpy(), m.faces, len(base))
+    out, det = with_detail(styl, base, m.faces, target, m.faces.numpy(), skin_mask(m.neutral, m))
+    np.testing.assert_allclose(out.numpy(), target + 0.003, atol=1e-6)
+    assert det.coverage == 1.0
+
+
+def test_mesh_detail_lands_on_target_surface(faces_and_target):
+    m, base, target, tv, tf = faces_and_target
+    skin = skin_mask(m.neutral, m)
+    assert not same_topology(tv, tf, m.faces, len(base))
+    out, det = carry_detail(base, base, m.faces, tv, tf, skin)  # no style: out should be the target
+    face = np.arange(len(base)) < 6706
+    before = _point_surface_distance(base.numpy()[face & skin], tv, tf)
+    after = _point_surface_distance(out.numpy()[face & skin], tv, tf)
+    # the bump is 0.01 units at the tip; the projected face lies on the target
+    assert before.max() > 0.008
+    assert after.mean() < 0.1 * before.mean() and after.max() < 2e-3, (before.mean(), after.mean(), after.max())
+    assert det.coverage > 0.95
+    # the style displacement is added unchanged on top
+    d = torch.zeros_like(base)
+    d[:, 1] = 0.004
+    out2, _ = carry_detail(base + d, base, m.faces, tv, tf, skin)
+    np.testing.assert_allclose((out2 - out).numpy(), d.numpy(), atol=1e-6)
+
+
+def test_point_cloud_detail(faces_and_target):
+    from mi_lego.mesh import sample_points
+
+    m, base, target, tv, tf = faces_and_target
+    skin = skin_mask(m.neutral, m)
+    pts = sample_points(tv, tf, 40000, 0)
+    out, det = carry_detail(base, base, m.faces, pts, None, skin)
+    near_tip = np.linalg.norm(base.numpy() - base.numpy()[m.landmarks[30].item()], axis=1) < 0.05
+    before = _point_surface_distance(base.numpy()[near_tip], tv, tf)
+    after = _point_surface_distance(out.numpy()[near_tip], tv, tf)
+    assert after.mean() < 0.25 * before.mean(), (before.mean(), after.mean())
+    assert det.coverage > 0.8
+
+
+def test_missing_surface_fades_to_fit(faces_and_target):
+    """A cropped target (front half only): the back of the head keeps the fitted face exactly."""
+    m, base, target, _, _ = faces_and_target
+    f = m.faces.numpy()
+    keep = (target[f].mean(1)[:, 2] > 0.2)                     # front-facing part only
+    tf = f[keep]
+    styl = base + 0.002
+    out, det = carry_detail(styl, base, m.faces, target, tf, skin_mask(m.neutral, m))
+    back = base.numpy()[:, 2] < -0.3
+    np.testing.assert_allclose(out.numpy()[back], styl.numpy()[back], atol=1e-6)
+    assert (det.weight[back] == 0).all() and (det.weight[~back] > 0).any()
+
+
+def test_behind_the_skin_follows_the_skin(faces_and_target):
+    m, base, target, tv, tf = faces_and_target
+    skin = skin_mask(m.neutral, m)
+    out, _ = carry_detail(base, base, m.faces, tv, tf, skin)
+    off = (out - base).numpy()
+    from scipy.spatial import cKDTree
+
+    b = base.numpy()
+    _, j = cKDTree(b[skin]).query(b[~skin])
+    np.testing.assert_allclose(off[~skin], off[skin][j], atol=1e-7)
+
+
+def test_bad_target_is_one_error(faces_and_target):
+    m, base, _, _, _ = faces_and_target
+    with pytest.raises(ValueError, match="finite"):
+        carry_detail(base, base, m.faces, np.full((10, 3), np.nan), None, skin_mask(m.neutral, m))
+
+
+def test_stylize_target_keeps_the_target(faces_and_target):
+    """With D_S as the 'style', stylize_target must give back the target itself (its own surface,
+    not its projection onto the face model), in its topology and in a different one."""
+    from mi_lego.lego.stylize import Style, stylize_target, style_ds
+
+    m, base, target, tv, tf = faces_and_target
+    ds = Style(style_ds(Style(None, "x")), "ds")
+    r = stylize_target((target.astype(np.float32), m.faces.numpy()), ds, "head", m, frame="target")
+    np.testing.assert_allclose(r["verts"].numpy(), target, atol=2e-5)
+    plain = stylize_target((target.astype(np.float32), m.faces.numpy()), ds, "head", m, frame="target", detail=False)
+    assert np.abs(plain["verts"].numpy() - target).max() > 5e-3 and plain["detail"] is None
+    r2 = stylize_target((tv, tf), ds, "head", m, frame="target")       # Loop-1: another topology
+    face = (np.arange(len(target)) < 6706) & skin_mask(m.neutral, m)
+    d_det = _point_surface_distance(r2["verts"].numpy()[face], tv, tf)
+    d_plain = _point_surface_distance(plain["verts"].numpy()[face], tv, tf)
+    assert d_det.mean() < 0.2 * d_plain.mean(), (d_det.mean(), d_plain.mean())
