@@ -28,7 +28,7 @@ def parse_set(items: list[str] | None) -> dict:
     out: dict = {}
     for item in items or []:
         key, sep, val = item.partition("=")
-        if not sep:
+        if not sep or not key.strip():
             raise CLIError(f"--set {item!r}: expected KEY=VALUE")
         try:
             out[key.strip()] = tomllib.loads(f"v = {val}")["v"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from . import CLIError
+from . import CLIError, parse_set
 
 
 def register(sub) -> None:
@@ -30,28 +30,13 @@ def register(sub) -> None:
     q.set_defaults(func=encode)
 
 
-def _parse_set(items: list[str]) -> dict:
-    import tomllib
-
-    out = {}
-    for item in items:
-        key, sep, val = item.partition("=")
-        if not sep or not key.strip():
-            raise CLIError(f"--set {item!r}: expected KEY=VALUE")
-        try:  # TOML literal (numbers, booleans, lists, quoted strings); else a bare string
-            out[key.strip()] = tomllib.loads(f"v = {val}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = val
-    return out
-
-
 def train_mage(args) -> int:
     import json
 
     from ..config import load_config
     from ..mage.train import TrainMageConfig, run_train_mage
 
-    overrides = {**_parse_set(args.set), "base": args.base, "steps": args.steps, "seed": args.seed,
+    overrides = {**parse_set(args.set), "base": args.base, "steps": args.steps, "seed": args.seed,
                  "num_threads": args.threads}
     if args.no_progress:
         overrides["progress"] = False

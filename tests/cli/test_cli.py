@@ -119,3 +119,13 @@ def test_demo(tmp_path, head_model):
     anim = lego / "animation"
     assert sorted(p.name for p in anim.iterdir()) == ["animation.gif", "animation.json", "frame_000.obj", "frame_000.png",
                                                        "frame_001.obj", "frame_001.png"]
+
+
+def test_set_overrides_parse_toml_literals_and_refuse_bad_items():
+    from mi_lego.cli import CLIError, parse_set
+
+    assert parse_set(["lr=1e-4", "name=x y", "flag=true", "xs=[1, 2]", " k =\"q\""]) == {
+        "lr": 1e-4, "name": "x y", "flag": True, "xs": [1, 2], "k": "q"}
+    for bad in ("lr", "=3"):
+        with pytest.raises(CLIError, match="expected KEY=VALUE"):
+            parse_set([bad])
