@@ -529,6 +529,10 @@ def build_tasks(cfg: Table1Config, out: Path):
                     continue
                 mcfg["run"] = str(run)
                 mcfg["run_sha256"] = _sha256(run / "D_T.pt")  # a re-fine-tuned D_T reruns its rows
+                if method == "lego":  # the surface carry's settings: changing them reruns the row
+                    from ..lego import transport
+
+                    mcfg["detail"] = {"near": transport.NEAR, "far": transport.FAR, "k": transport.PLANE_K}
                 if run.parent == ft_dir and f"finetune.{style}.{variant}" not in {t.key for t in tasks}:
                     # not shipped: fine-tuned once, cached in ft_dir (one task for rows sharing a D_T)
                     tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",

@@ -30,8 +30,9 @@ import torch
 #: FAR (fractions of the template's bounding-box diagonal; MAGE's mean encoding error on the
 #: benchmark is about 0.007).
 NEAR, FAR = 0.015, 0.04
-#: Neighbours of the local surface fit for point-cloud targets.
-PLANE_K = 24
+#: Neighbours of the local surface fit for point-cloud targets (chosen on validation faces, seed
+#: 5000, 5k-point clouds: GT surface error 0.183 % at 12 against 0.214 % at 24 and worse beyond).
+PLANE_K = 12
 
 
 @dataclass
