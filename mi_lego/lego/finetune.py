@@ -55,6 +55,7 @@ iteration and :func:`finish` (the final files), so a test or a notebook can run 
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -466,6 +467,11 @@ class FinetuneRun:
     t_iter: list = field(default_factory=list)  # seconds per iteration run
     terms: dict = field(default_factory=dict)   # the last iteration's loss terms (floats)
     vert_first: float | None = None       # L_vert at the first iteration run (the guard's reference)
+
+    @functools.cached_property
+    def ds_rmse(self) -> float:
+        """RMSE of D_S(z_ref) to M_T: the exemplar error before fine-tuning (the guard's bound)."""
+        return float((self.ds_ref - self.mt).pow(2).mean().sqrt())
     warned: bool = False                  # the guard warned once (force = true)
 
 
@@ -665,9 +671,8 @@ def check_divergence(ft: FinetuneRun, step: int) -> str | None:
         return f"L_vert is {v}"
     if ft.vert_first > 0 and v > cfg.guard_rise * ft.vert_first:
         return f"L_vert rose {v / ft.vert_first:.0f}x ({ft.vert_first:.3g} -> {v:.3g})"
-    ds_rmse = float((ft.ds_ref - ft.mt).pow(2).mean().sqrt())
-    if np.sqrt(v) > ds_rmse:
-        return f"D_T(z_ref) is {np.sqrt(v):.4f} from M_T (RMSE), farther than D_S(z_ref)'s {ds_rmse:.4f}"
+    if np.sqrt(v) > ft.ds_rmse:
+        return f"D_T(z_ref) is {np.sqrt(v):.4f} from M_T (RMSE), farther than D_S(z_ref)'s {ft.ds_rmse:.4f}"
     return None
 
 
@@ -696,7 +701,7 @@ def finish(ft: FinetuneRun) -> dict[str, Any]:
                "s_per_iteration_median": float(np.median(t_iter)) if t_iter else None,
                "last": ft.terms, "ref_fit_mse": ft.ref_mse,
                "ds_ref_rmse_ms": float((ft.ds_ref - ft.ms).pow(2).mean().sqrt()),   # D_S(z_ref) vs M_S: D_S's own error
-               "vert_rmse_ds": float((ft.ds_ref - ft.mt).pow(2).mean().sqrt()),     # before fine-tuning, vs M_T
+               "vert_rmse_ds": ft.ds_rmse,                                          # before fine-tuning, vs M_T
                "vert_rmse_dt": float((mt_star - ft.mt).pow(2).mean().sqrt()),      # after, vs M_T
                "renderer": repr(ft.renderer), "encoder": ft.enc_name, "encoder_weights": ft.enc_fp}
     if ft.id_term is not None:

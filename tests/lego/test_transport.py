@@ -8,10 +8,9 @@ from mi_lego.lego.transport import carry_detail, same_topology, skin_mask, with_
 
 
 def _point_surface_distance(p, v, f):
-    import igl
+    from mi_lego.mesh.registration import closest_points
 
-    return np.sqrt(igl.point_mesh_squared_distance(np.asarray(p, np.float64), np.asarray(v, np.float64),
-                                                   np.asarray(f, np.int64))[0])
+    return np.sqrt(closest_points(p, v, f)[0])
 
 
 @pytest.fixture(scope="module")
