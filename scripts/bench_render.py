@@ -14,7 +14,8 @@ iteration):
   default), to show what the fused adjoint buys;
 - ``naive``: one ``dr.wrap``-ped ``mi.render`` per view, the scene loaded from XML for every
   view, stock Mitsuba silhouettes (what a Mitsuba tutorial would write);
-- first call of a fresh process, with a cold and with a warm Dr.Jit kernel cache;
+- first call of a fresh process, with a cold and with a warm Dr.Jit kernel cache (warm: the median
+  of FIRST_CALL_RUNS processes, every run recorded);
 - a profile of one steady iteration (phases timed with a sync at each boundary; Dr.Jit's
   kernel history for the kernels' own execution time);
 - the Monte Carlo bound: the rays one iteration traces (counted by type in an instrumented
@@ -52,6 +53,8 @@ from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa
 
 #: The issue's targets (docs/render.md): steady fwd+bwd, first call, speed-up, bound ratio.
 TARGETS = {"steady_fwdbwd_s": 0.8, "first_call_s": 2.0, "speedup_vs_naive": 2.5, "bound_ratio": 1.6}
+#: Fresh processes timed for the warm-cache first call (the median is the reported number).
+FIRST_CALL_RUNS = 5
 
 
 def peak_rss_mb() -> float:
@@ -427,7 +430,11 @@ def write_md(path: Path, data: dict) -> None:
         lines += ["", "## First call of a fresh process (11,248 vertices)", "",
                   "| kernel cache | Renderer() s | first fwd s | first fwd+bwd s |", "|---|---|---|---|"]
         for k in ("cold", "warm"):
-            lines.append(f"| {k} | {fc[k]['init_s']:.2f} | {fc[k]['fwd_s']:.2f} | {fc[k]['fwdbwd_s']:.2f} |")
+            lines.append(f"| {k}{' (median process)' if 'runs' in fc[k] else ''} | {fc[k]['init_s']:.2f} | "
+                         f"{fc[k]['fwd_s']:.2f} | {fc[k]['fwdbwd_s']:.2f} |")
+        if "runs" in fc["warm"]:
+            lines += ["", f"Warm first fwd+bwd of each of {len(fc['warm']['runs'])} fresh processes: "
+                      + ", ".join(f"{r['fwdbwd_s']:.2f}" for r in fc["warm"]["runs"]) + " s."]
         pr = data["profile"]
         lines += ["", "## Where one steady iteration goes (11,248 vertices, fused)", "",
                   "Phases timed with a `dr.sync_thread()` at each boundary (so the iteration is slower "
@@ -538,8 +545,12 @@ def main() -> int:
                           "load_average_at_start": open("/proc/loadavg").read().split()[:3]}
         fc_args = ["--rig", a.rig, "--res", str(a.res), "--spp", str(a.spp), "--sppc", str(sppc), "--sppp", str(sppp)]
         cold_home = tempfile.mkdtemp(prefix="mi_lego_bench_cold_")
-        data["first_call"] = {"cold": first_call_subprocess(cold_home, ["head", *fc_args]),
-                              "warm": first_call_subprocess(cold_home, ["head", *fc_args])}
+        cold = first_call_subprocess(cold_home, ["head", *fc_args])
+        # the warm first call varies 1.5-4.6 s between processes on this shared machine: report the
+        # median of FIRST_CALL_RUNS fresh processes and keep every run
+        warm_runs = [first_call_subprocess(cold_home, ["head", *fc_args]) for _ in range(FIRST_CALL_RUNS)]
+        med = sorted(warm_runs, key=lambda r: r["fwdbwd_s"])[len(warm_runs) // 2]
+        data["first_call"] = {"cold": cold, "warm": dict(med, runs=warm_runs)}
         print("first call", json.dumps(data["first_call"]), flush=True)
         data["bench"] = []
         for region in a.regions.split(","):

@@ -19,6 +19,10 @@ Each case is reconstructed by the same pipeline as the CLI (dlib landmarks inclu
 - landmark reprojection: the fitted model's 68 landmark vertices through the fitted camera vs
   the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's.
 
+The three views are reconstructed twice: with the CLI's defaults (a focal length and an expression
+per photo) and with ``--same-camera --same-expression``, which is how they were taken (one camera,
+one held expression); the 3-view target is judged on the second.
+
 Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_validation.py`
 (about 10 minutes on 2 cores; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
@@ -66,7 +70,10 @@ def cases(quick: bool):
     c = [dict(name="face0_front_plain", face=0, views=[0], light=0, clutter=False, expr_scale=0.0),
          dict(name="face1_front_clutter_expr", face=1, views=[8], light=1, clutter=True, expr_scale=1.0),
          dict(name="face2_front_clutter", face=2, views=[0], light=2, clutter=True, expr_scale=0.5),
-         dict(name="face2_3views_plain", face=2, views=[-25, 0, 25], light=2, clutter=False, expr_scale=0.5)]
+         dict(name="face2_3views_plain", face=2, views=[-25, 0, 25], light=2, clutter=False, expr_scale=0.5),
+         # the same photos as the capture was made (one camera, one held expression): the target's case
+         dict(name="face2_3views_same", face=2, views=[-25, 0, 25], light=2, clutter=False, expr_scale=0.5,
+              same=True)]
     return c[:2] if quick else c
 
 
@@ -215,11 +222,13 @@ def main() -> int:
         paths, truths = photos(c, cache, model, uvs, alb, ids[k].numpy(), ex, work, args.photo_cache, S)
         t0 = time.perf_counter()
         out = work / c["name"]
-        row = {"case": c["name"], "views": c["views"], "clutter": c["clutter"], "light": LIGHTS[c["light"]]}
+        row = {"case": c["name"], "views": c["views"], "clutter": c["clutter"], "light": LIGHTS[c["light"]],
+               "same": bool(c.get("same", False))}
         try:
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               progress=False, model=model, lm_offsets=not args.no_offsets,
-                              refine_kw=json.loads(args.refine_kw))
+                              refine_kw=json.loads(args.refine_kw), same_camera=c.get("same", False),
+                              same_expression=c.get("same", False))
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
             rows.append(row)
@@ -248,7 +257,7 @@ def main() -> int:
         row["albedo_de2000"] = float(de.mean())
         row["albedo_de2000_gain"] = float(ciede(np.clip(alb_fit * g, 0, 1), alb)[tmask].mean())
         row["albedo_gain"] = g
-        lm_pct, lm_dlib = [], []
+        lm_pct, lm_dlib, lm_contour, lm_inner = [], [], [], []
         for j, (tr, cam) in enumerate(zip(truths, rec["cameras"])):
             with torch.no_grad():
                 vj = model(ident[None], exf[j:j + 1])[0]
@@ -256,14 +265,21 @@ def main() -> int:
                                torch.tensor(cam["t"], dtype=torch.float32))
                 uv = project(vc[model.landmarks], cam["focal_px"], *cam["principal_point"]).numpy()
             e_true = eye_distance(tr.landmarks)
-            lm_pct.append(float(100 * np.sqrt(((uv - tr.landmarks) ** 2).sum(1).mean()) / e_true))
+            e2 = ((uv - tr.landmarks) ** 2).sum(1)
+            lm_pct.append(float(100 * np.sqrt(e2.mean()) / e_true))
+            lm_contour.append(float(100 * np.sqrt(e2[:17].mean()) / e_true))
+            lm_inner.append(float(100 * np.sqrt(e2[17:].mean()) / e_true))
             dl = np.asarray(rec["detections"][j]["landmarks"])
             lm_dlib.append(float(100 * np.sqrt(((dl - tr.landmarks) ** 2).sum(1).mean()) / e_true))
         row["landmark_pct_eye"] = float(np.mean(lm_pct))
+        row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_contour)), float(np.mean(lm_inner))
         row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
         row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
         rl, (sa, sb, m) = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
         row["relit"] = rl
+        # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
+        row["relit_true_albedo_psnr_db"] = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb)[0]["psnr_db"]
+        row["relit_true_mesh_psnr_db"] = relight_scores(cache, model, uvs, v_true, alb, v_true, alb_fit)[0]["psnr_db"]
         row["photo_psnr_mask_db"] = [m_["psnr_mask_db"] for m_ in rec["metrics"]["photometric"]]
         rows.append(row)
         figs.append((c["name"], sa, sb))
@@ -290,12 +306,15 @@ def main() -> int:
 def summarise(rows):
     ok = [r for r in rows if "error" not in r]
     one = [r for r in ok if len(r["views"]) == 1]
-    three = [r for r in ok if len(r["views"]) == 3]
+    three = [r for r in ok if len(r["views"]) == 3 and r.get("same")]
+    three_default = [r for r in ok if len(r["views"]) == 3 and not r.get("same")]
     s = {"failed_cases": [r["case"] for r in rows if "error" in r]}
     if one:
         s["vertex_pct_1view_mean"] = float(np.mean([r["vertex_pct"] for r in one]))
     if three:
         s["vertex_pct_3views_mean"] = float(np.mean([r["vertex_pct"] for r in three]))
+    if three_default:
+        s["vertex_pct_3views_defaults_mean"] = float(np.mean([r["vertex_pct"] for r in three_default]))
     if ok:
         s["relit_psnr_db_mean"] = float(np.mean([r["relit"]["psnr_db"] for r in ok]))
         s["landmark_pct_eye_mean"] = float(np.mean([r["landmark_pct_eye"] for r in ok]))
@@ -326,17 +345,27 @@ def markdown(rec) -> str:
                  f"({r['relit']['psnr_gain_db']:.1f}) | {r['relit']['ssim']:.3f} | {r['landmark_pct_eye']:.2f} | "
                  f"{r['dlib_vs_truth_pct_eye']:.2f} | {r['focal_fit_px']:.0f} / {r['focal_true_px']:.0f} | "
                  f"{r['time_s']:.0f} |")
+    L += ["", "What limits relighting and the landmarks: the relit PSNR with one of the two fitted parts replaced "
+          "by the truth, and the landmark reprojection split into the jaw contour (0-16) and the inner 51 points.", "",
+          "| case | relit PSNR dB | with the true albedo | with the true mesh | landmarks % IOD | contour | inner |",
+          "|---|---|---|---|---|---|---|"]
+    for r in rec["cases"]:
+        if "error" not in r and "relit_true_albedo_psnr_db" in r:
+            L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} | {r['relit_true_albedo_psnr_db']:.1f} | "
+                     f"{r['relit_true_mesh_psnr_db']:.1f} | {r['landmark_pct_eye']:.2f} | "
+                     f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} |")
     s, t = rec["summary"], rec["targets"]
     yn = {True: "PASS", False: "FAIL"}
     L += ["", "## Against the targets", "",
           "| target | measured | result |", "|---|---|---|",
           f"| face-region vertex error, 1 frontal photo <= {t['vertex_pct_1view']} % | "
           f"{s.get('vertex_pct_1view_mean', float('nan')):.2f} % | {yn[s['pass']['vertex_1view']]} |",
-          f"| face-region vertex error, 3 views <= {t['vertex_pct_3views']} % | "
+          f"| face-region vertex error, 3 views <= {t['vertex_pct_3views']} % (`--same-camera --same-expression`, "
+          f"as the photos were taken; with the defaults {s.get('vertex_pct_3views_defaults_mean', float('nan')):.2f} %) | "
           f"{s.get('vertex_pct_3views_mean', float('nan')):.2f} % | {yn[s['pass']['vertex_3views']]} |",
-          f"| relit PSNR >= {t['relit_psnr_db']} dB | {s.get('relit_psnr_db_mean', float('nan')):.1f} dB | "
+          f"| relit PSNR >= {t['relit_psnr_db']} dB (mean of every case) | {s.get('relit_psnr_db_mean', float('nan')):.1f} dB | "
           f"{yn[s['pass']['relit_psnr']]} |",
-          f"| landmark reprojection <= {t['landmark_pct_eye']} % IOD | {s.get('landmark_pct_eye_mean', float('nan')):.2f} % "
+          f"| landmark reprojection <= {t['landmark_pct_eye']} % IOD (mean of every case) | {s.get('landmark_pct_eye_mean', float('nan')):.2f} % "
           f"| {yn[s['pass']['landmarks']]} |", ""]
     if s["failed_cases"]:
         L.append(f"Failed cases: {', '.join(s['failed_cases'])}.")

@@ -12,7 +12,14 @@ so every fit is full rank):
 - ``det r``: ``det(J_i)^(1/3) d_i`` (its isotropic part); ``stretch r``: J with the rotation removed;
 - ``affine r``: ``d_i + (A_i - I) delta_i``, A the style's local affine map (M_S -> M_T) and
   delta T's difference to M_S minus its local mean;
-- ``gated r``: the same, weighted by ``exp(-residual_i / 0.05)`` where the style is not locally affine.
+- ``gated r``: the same, weighted by ``exp(-residual_i / 0.05)`` where the style is not locally affine;
+- ``warp s``: the style as a deformation of space attached to the landmarks: every skin vertex of T
+  is carried into the exemplar's frame by the landmarks' offsets ``L_S - L_T`` (Gaussian weights of
+  width s over the distance to each landmark, normalised) and takes ``d`` at the closest point of
+  M_S's skin there (barycentric);
+- ``warp s, linear``: that rule as a D_T linear in the identity code can carry it: the per-vertex
+  least-squares fit ``d(T) ~ a + B c`` (c: T's identity coefficients, ridge ``RIDGE``) over
+  ``--n-train`` neutral training faces (seed ``TRAIN_SEED``), evaluated on the validation faces.
 
 Writes results/transfer_rules.md and .json.
 
@@ -38,8 +45,11 @@ os.environ.setdefault("MI_LEGO_DATA", str(REPO.parent / "shared" / "ict_facekit"
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 
 VALIDATION_SEED = 5000
+TRAIN_SEED = 4100
 RADII = (0.1, 0.2)
 GATE = 0.05
+WARP_SIGMA = 0.05
+RIDGE = 10.0
 
 
 def _weights(src: np.ndarray, r: float):
@@ -67,6 +77,30 @@ def _local_map(W, src, dst, n_src, n_dst, r) -> np.ndarray:
     return A @ np.linalg.inv(B)
 
 
+def warp_rule(ms: np.ndarray, d: np.ndarray, t: np.ndarray, skin_faces: np.ndarray, skin: np.ndarray,
+              lm: np.ndarray, sigma: float = WARP_SIGMA) -> np.ndarray:
+    """``warp sigma``: (V, 3) float64 displacement for face ``t`` (V, 3); ``skin`` bool (V,) vertices
+    moved, ``skin_faces`` (F', 3) M_S's skin triangles, ``lm`` (68,) landmark vertex indices."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    v = np.nonzero(skin)[0]
+    dist2 = ((t[v][:, None, :] - t[lm][None]) ** 2).sum(-1)
+    w = np.exp(-(dist2 - dist2.min(1, keepdims=True)) / (2 * sigma * sigma))
+    p = t[v] + (w / w.sum(1, keepdims=True)) @ (ms[lm] - t[lm])
+    moved = np.linalg.norm(d, axis=1) > 1e-7
+    out = np.zeros_like(d)
+    if not moved.any():
+        return out
+    # only points within 0.1 of the style's support can land where d is not zero (a speed-up)
+    near = cKDTree(ms[moved]).query(p, distance_upper_bound=0.1)[0] < np.inf
+    mesh = trimesh.Trimesh(ms, skin_faces, process=False)
+    cp, _, tri = trimesh.proximity.closest_point(mesh, p[near])
+    bc = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], cp)
+    out[v[near]] = np.einsum("nk,nkj->nj", bc, d[skin_faces[tri]])
+    return out
+
+
 def main() -> int:
     from mi_lego.eval.benchmark import STYLES, benchmark_faces, ground_truth
     from mi_lego.eval.judges import region_masks, style_fraction
@@ -76,15 +110,24 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n-identities", type=int, default=6)
+    ap.add_argument("--n-train", type=int, default=120, help="training faces of the 'warp, linear' rule")
     ap.add_argument("--results", default=str(REPO / "results"))
     args = ap.parse_args()
     t0 = time.time()
     model = FaceModel("head")
     masks = region_masks(model)
     nrm = lambda v: vertex_normals(torch.as_tensor(v, dtype=torch.float32)[None], model.faces)[0].double().numpy()  # noqa: E731
+    skin = masks["surface"]
+    F = model.faces.numpy()
+    skin_faces = F[skin[F].all(1)]
+    lm = model.landmarks.numpy()
+    val = benchmark_faces(model, args.n_identities, VALIDATION_SEED)
+    train_ids = model.sample_identity(args.n_train, TRAIN_SEED, 0.8)
     with torch.no_grad():
-        faces = [model(f["identity"][None], f["expression"][None])[0].numpy().astype(np.float64)
-                 for f in benchmark_faces(model, args.n_identities, VALIDATION_SEED)]
+        faces = [model(f["identity"][None], f["expression"][None])[0].numpy().astype(np.float64) for f in val]
+        train = model(train_ids).numpy().astype(np.float64)
+    X = np.c_[np.ones(args.n_train), train_ids.numpy()]
+    Xv = [np.r_[1.0, f["identity"].numpy()] for f in val]
     res: dict[str, dict[str, float]] = {}
     for style in STYLES:
         ex = ensure_style(style, model)
@@ -99,8 +142,10 @@ def main() -> int:
                      + np.einsum("nij,njk,nik->n", A, _moment(W, ms, ms), A))
             rel = np.clip(resid, 0, None) / (np.trace(_moment(W, d, d), axis1=1, axis2=2) + 1e-12)
             per_r[r] = (W, A - np.eye(3), np.asarray(W.sum(1)).ravel(), np.exp(-rel / GATE)[:, None])
+        Yw = np.stack([warp_rule(ms, d, t, skin_faces, skin, lm).ravel() for t in train])
+        Wlin = np.linalg.solve(X.T @ X + RIDGE * np.diag(np.r_[0.0, np.ones(X.shape[1] - 1)]), X.T @ Yw)
         rows: dict[str, list[float]] = {}
-        for t in faces:
+        for t, xv in zip(faces, Xv):
             d_gt = ground_truth(style, t, model).astype(np.float64) - t
             cand = {"offset": d}
             for r, (W, AI, ws, gate) in per_r.items():
@@ -114,6 +159,8 @@ def main() -> int:
                 corr = np.einsum("nij,nj->ni", AI, diff - (W @ diff) / np.maximum(ws, 1e-12)[:, None])
                 cand[f"affine {r}"] = d + corr
                 cand[f"gated {r}"] = d + gate * corr
+            cand[f"warp {WARP_SIGMA}"] = warp_rule(ms, d, t, skin_faces, skin, lm)
+            cand[f"warp {WARP_SIGMA}, linear"] = (xv @ Wlin).reshape(-1, 3)
             for k, v in cand.items():
                 rows.setdefault(k, []).append(style_fraction(v, d_gt, masks["surface"]))
         res[style] = {k: float(np.mean(v)) for k, v in rows.items()}
@@ -123,7 +170,7 @@ def main() -> int:
     above = {k: int(sum(res[s][k] > res[s]["offset"] for s in STYLES)) for k in rules}
     cmd = "python scripts/transfer_rules.py" + "".join(f" {a}" for a in sys.argv[1:])
     doc = {"command": cmd, "seed": VALIDATION_SEED, "n_identities": args.n_identities, "radii": list(RADII),
-           "gate": GATE, "per_style": res, "mean": mean, "styles_above_offset": above, "wall_s": time.time() - t0,
+           "gate": GATE, "warp_sigma": WARP_SIGMA, "ridge": RIDGE, "train_seed": TRAIN_SEED, "n_train": args.n_train, "per_style": res, "mean": mean, "styles_above_offset": above, "wall_s": time.time() - t0,
            "machine": machine_info(), "versions": package_versions()}
     out = Path(args.results)
     atomic_write_text(out / "transfer_rules.json", json.dumps(doc, indent=1))

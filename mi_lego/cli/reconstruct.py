@@ -16,6 +16,12 @@ def register(sub) -> None:
     p.add_argument("--iters", type=int, default=60, help="photometric iterations")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
+    p.add_argument("--same-camera", action="store_true",
+                   help="several photos from one camera at one zoom: fit one focal length (photos of one size)")
+    p.add_argument("--same-expression", action="store_true",
+                   help="several photos of a face held still: fit one expression (default: one per photo)")
+    p.add_argument("--no-landmark-offsets", action="store_true",
+                   help="use dlib's points as they are (default: correct their learned gap to ICT's landmark vertices)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -29,7 +35,9 @@ def run(args) -> int:
 
         raise CLIError("--res must be >= 32, --iters >= 0, --lm-iters >= 1, --spp >= 1")
     r = reconstruct(args.photos, args.out, face=args.face, min_eye_px=args.min_eye_px, res=args.res,
-                    iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet)
+                    iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet,
+                    lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
+                    same_expression=args.same_expression)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

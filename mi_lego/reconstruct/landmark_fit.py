@@ -94,13 +94,17 @@ def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
 
 def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int]], *, iters: int = 400,
                   w_id: float = 2e-3, w_exp: float = 2e-3, share_expression: bool = False,
-                  focal: float | None = None, offsets: np.ndarray | None = None, progress=None) -> LandmarkFit:
+                  focal: float | None = None, share_focal: bool = False, offsets: np.ndarray | None = None,
+                  progress=None) -> LandmarkFit:
     """Fit ``model`` (a :class:`mi_lego.face.FaceModel`) to 68-point ``landmarks`` (P arrays (68, 2),
     pixels) of P photos of one person (sizes (W, H)). One identity; expression, pose and focal
-    length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels).
+    length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels;
+    ``share_focal``: one focal length for every photo, which needs photos of one size: one camera).
     ``offsets`` (68, 3) model units: added to the landmark vertices before projection (the dlib /
     ICT definition gap, :mod:`.landmark_offsets`); the reported RMS is against the offset points."""
     P = len(landmarks)
+    if share_focal and len(set(map(tuple, sizes))) > 1:
+        raise ValueError(f"share_focal needs photos of one size (one camera); got sizes {sorted(set(map(tuple, sizes)))}")
     lm_idx = model.landmarks
     nb = model.neutral[lm_idx].double()  # (68, 3)
     if offsets is not None:
@@ -125,7 +129,8 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
     expr = torch.zeros(1 if share_expression else P, model.n_expression, dtype=torch.float64, requires_grad=True)
     rvec = torch.zeros(P, 3, dtype=torch.float64, requires_grad=True)
     t = torch.tensor(t_init, dtype=torch.float64, requires_grad=True)
-    logf = torch.tensor([math.log(x) for x in f0], dtype=torch.float64, requires_grad=focal is None)
+    logf = torch.tensor([math.log(x) for x in f0[:1 if share_focal else P]], dtype=torch.float64,
+                        requires_grad=focal is None)
     logf0 = torch.tensor([math.log(FOCAL_PRIOR * max(W, H)) for (W, H) in sizes], dtype=torch.float64)
 
     def loss_fn(stage: int):
@@ -135,13 +140,13 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
         for p in range(P):
             e = expr[0 if share_expression else p]
             v = pts + torch.einsum("k,kvc->vc", e, Be)
-            uv = project(to_camera(v, rvec[p], t[p]), torch.exp(logf[p]), *cxy[p])
+            uv = project(to_camera(v, rvec[p], t[p]), torch.exp(logf[0 if share_focal else p]), *cxy[p])
             r2 = ((uv - tgt[p]) ** 2).sum(-1) / eyes[p] ** 2
             per.append(r2.detach())
             total = total + (w * _charbonnier(r2)).sum() / w.sum()
         total = total / P
         if focal is None:
-            total = total + 1e-3 * (((logf - logf0) / FOCAL_LOG_SD) ** 2).mean()
+            total = total + 1e-3 * (((logf - logf0[:len(logf)]) / FOCAL_LOG_SD) ** 2).mean()
         if stage:
             total = total + w_id * (ident ** 2).mean() + w_exp * expr.abs().mean()
         return total, per
@@ -164,8 +169,9 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
     with torch.no_grad():
         _, per = loss_fn(1)
     rms_eye = np.array([float(torch.sqrt(r.mean())) for r in per])
-    cams = [Camera(rvec[p].detach().numpy().copy(), t[p].detach().numpy().copy(), float(torch.exp(logf[p].detach())),
-                   cxy[p][0], cxy[p][1], tuple(sizes[p])) for p in range(P)]
+    cams = [Camera(rvec[p].detach().numpy().copy(), t[p].detach().numpy().copy(),
+                   float(torch.exp(logf[0 if share_focal else p].detach())), cxy[p][0], cxy[p][1], tuple(sizes[p]))
+            for p in range(P)]
     ex = expr.detach().numpy()
     if share_expression:
         ex = np.repeat(ex, P, axis=0)

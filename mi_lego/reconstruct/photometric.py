@@ -181,14 +181,16 @@ class PhotoFit:
 
 
 def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
-           iters: int = 60, spp: int = 8, w_lm: float = 0.5, w_id: float = 2e-3, w_exp: float = 2e-3,
+           iters: int = 60, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
            w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
-           progress=None, seed: int = 0) -> PhotoFit:
+           share_expression: bool = False, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
-    against the current albedo (:func:`reestimate_light`); 0: keep the first estimate."""
+    against the current albedo (:func:`reestimate_light`); 0: keep the first estimate.
+    ``share_expression``: one expression for every photo (photo 1's initial one), as for a face that
+    holds still while the photos are taken."""
     from .scene import PhotoScene
 
     P = len(crops)
@@ -204,12 +206,13 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         cam_info.append((f, cx, cy))
 
     ident = torch.tensor(init.identity, dtype=torch.float32, requires_grad=fit_shape)
-    expr = torch.tensor(init.expression, dtype=torch.float32, requires_grad=fit_shape)
+    expr = torch.tensor(init.expression[:1] if share_expression else init.expression, dtype=torch.float32,
+                        requires_grad=fit_shape)
     rvec = torch.tensor(np.stack([c.rvec for c in init.cameras]), dtype=torch.float32, requires_grad=True)
     tvec = torch.tensor(np.stack([c.t for c in init.cameras]), dtype=torch.float32, requires_grad=True)
 
     with torch.no_grad():
-        v0 = model(ident[None], expr)
+        v0 = model(ident[None], expr).expand(P, -1, -1)
         sun_dirs, base = [], []
         for p in range(P):
             vc = to_camera(v0[p], rvec[p], tvec[p])
@@ -249,7 +252,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     for it in range(iters):
         if relight_at > 0 and it == int(relight_at * iters):
             with torch.no_grad():
-                v_now = model(ident[None], expr)
+                v_now = model(ident[None], expr).expand(P, -1, -1)
                 alb_v = tex.detach().numpy()[uv_px[:, 1], uv_px[:, 0]]
                 for p in range(P):
                     vc = to_camera(v_now[p], rvec[p], tvec[p])
@@ -258,7 +261,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                                                    sun_dirs[p])
                     scenes[p].set_sun(sun_dirs[p])
         opt.zero_grad()
-        verts = model(ident[None], expr)  # (P, V, 3)
+        verts = model(ident[None], expr).expand(P, -1, -1)  # (P, V, 3)
         total = 0.0
         for p in range(P):
             vc = to_camera(verts[p], rvec[p], tvec[p])
@@ -293,7 +296,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
 
     renders, metrics = [], []
     with torch.no_grad():
-        verts = model(ident[None], expr)
+        verts = model(ident[None], expr).expand(P, -1, -1)
         for p in range(P):
             vc = to_camera(verts[p], rvec[p], tvec[p])
             n = vertex_normals(vc, faces_t)
@@ -310,6 +313,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                             "landmark_rms_pct_eye": 100 * lm_rms / eyes[p], "mask_pixels": int(m.sum())})
     cams = [Camera(rvec[p].detach().double().numpy(), tvec[p].detach().double().numpy(), init.cameras[p].f,
                    init.cameras[p].cx, init.cameras[p].cy, init.cameras[p].size) for p in range(P)]
-    return PhotoFit(ident.detach().numpy().copy(), expr.detach().numpy().copy(), cams, tex.detach().numpy().copy(),
+    return PhotoFit(ident.detach().numpy().copy(), expr.detach().expand(P, -1).numpy().copy(), cams,
+                    tex.detach().numpy().copy(),
                     amb.detach().clamp_min(0).numpy().copy(), sun.detach().clamp_min(0).numpy().copy(),
                     np.stack(sun_dirs), renders, history, metrics)

@@ -45,11 +45,15 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
 
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
                 res: int = 160, iters: int = 60, lm_iters: int = 300, spp: int = 8, seed: int = 0,
-                progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None) -> dict:
+                progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
+                same_camera: bool = False, same_expression: bool = False) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
-    arguments of :func:`.photometric.refine` (regulariser weights, learning rates)."""
+    arguments of :func:`.photometric.refine` (regulariser weights, learning rates).
+    Several photos: ``same_camera`` fits one focal length for all of them (one camera, one zoom;
+    the photos must have one size), ``same_expression`` one expression (a face held still while it
+    is photographed from several sides); by default each photo has its own of both."""
     import torch
     from tqdm import tqdm
 
@@ -62,6 +66,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0
+    if same_camera and len({ph.size for ph in photos}) > 1:
+        raise ReconstructError("same camera: the photos have different sizes "
+                               f"({', '.join(f'{w}x{h}' for w, h in sorted({ph.size for ph in photos}))}); "
+                               "drop --same-camera or give photos of one size")
     torch.manual_seed(seed)
     model = model or FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
@@ -71,12 +79,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     try:
         t1 = time.perf_counter()
         init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
-                             offsets=offsets, progress=bar.update)
+                             offsets=offsets, progress=bar.update, share_focal=same_camera and P > 1,
+                             share_expression=same_expression and P > 1)
         t_lm = time.perf_counter() - t1
         crops = [make_crop(ph.rgb, d.landmarks, res)[0] for ph, d in zip(photos, dets)]
         t2 = time.perf_counter()
         fit = refine(model, uvs, crops, [d.landmarks for d in dets], init, res=res, iters=iters, spp=spp,
-                     offsets=offsets, progress=bar.update, seed=seed, **(refine_kw or {}))
+                     offsets=offsets, progress=bar.update, seed=seed, share_expression=same_expression and P > 1,
+                     **(refine_kw or {}))
         t_ph = time.perf_counter() - t2
     finally:
         bar.close()
@@ -111,7 +121,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
         "settings": {"res": res, "iters": iters, "lm_iters": lm_iters, "spp": spp, "seed": seed,
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
-                     "refine": dict(refine_kw or {})},
+                     "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
+                     "same_expression": bool(same_expression)},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph,
                       "total": time.perf_counter() - t0},
         "licence": LICENCE_NOTE,

@@ -107,3 +107,16 @@ def test_unsupported_mode_refused(tmp_path):
     Image.fromarray(np.zeros((32, 32, 3), np.float32)[..., 0] + np.nan, mode="F").save(p)
     with pytest.raises(ReconstructError, match="NaN"):
         load_photo(p)
+
+
+def test_same_camera_needs_one_photo_size(tmp_path, capsys, astronaut):
+    """``--same-camera`` with photos of two sizes: one line, nothing written."""
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    Image.fromarray(astronaut).save(a)
+    Image.fromarray(astronaut).resize((480, 480)).save(b)
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(a), str(b), "--out", str(out), "--quiet", "--same-camera", "--min-eye-px", "20"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and "different sizes" in err and "512x512" in err
+    assert not out.exists()

@@ -118,3 +118,47 @@ def test_reestimate_light_recovers_direction():
     with torch.no_grad():  # as refine calls it
         d = reestimate_light(verts, n, alb, crop, f, 32.0, 32.0, -start)
     assert math.degrees(math.acos(np.clip(-d @ to_light, -1, 1))) < 3.0
+
+
+def test_shared_focal_and_expression_across_views(setup):
+    """Two views of one held expression from one camera: one focal length and one expression are
+    fitted (the same in every camera / row), the landmarks still reproject to < 1 % of the eye
+    distance, and photos of different sizes cannot share a focal length."""
+    m, _ = setup
+    ident = m.sample_identity(1, 8001)[0]
+    expr = torch.zeros(m.n_expression)
+    expr[m.expression_names.index("jawOpen")] = 0.4
+    with torch.no_grad():
+        v = m(ident[None], expr[None])[0]
+        lms = [project(to_camera(v[m.landmarks], torch.tensor([0.0, yaw, 0.0]), torch.tensor([0.0, 0.0, -3.0])),
+                       900.0, 256, 256).double().numpy() for yaw in (-0.4, 0.4)]
+    r = fit_landmarks(m, lms, [(512, 512)] * 2, iters=200, share_focal=True, share_expression=True)
+    assert r.cameras[0].f == r.cameras[1].f
+    np.testing.assert_array_equal(r.expression[0], r.expression[1])
+    assert r.rms_eye.max() < 0.01
+    with pytest.raises(ValueError, match="one size"):
+        fit_landmarks(m, lms, [(512, 512), (640, 480)], iters=2, share_focal=True)
+
+
+def test_refine_shares_one_expression_across_views(setup):
+    """The photometric refinement with ``share_expression``: every photo's fitted expression is the
+    same row; without it the rows move apart (tiny renders, true landmarks, a few steps)."""
+    from mi_lego.reconstruct.photometric import make_crop, refine
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    ident = m.sample_identity(1, 8002)[0].numpy()
+    expr = np.zeros(m.n_expression, np.float32)
+    expr[m.expression_names.index("mouthSmile_L")] = 0.5
+    alb = procedural_albedo(m, s, 3)
+    cache: dict = {}
+    shots = [render_photo(cache, m, s, alb, ident, expr, yaw_deg=yaw, size=192, spp=4, seed=j)
+             for j, yaw in enumerate((-20.0, 20.0))]
+    lms = [p.landmarks.astype(np.float64) for p in shots]
+    init = fit_landmarks(m, lms, [(192, 192)] * 2, iters=60, share_focal=True, share_expression=True)
+    crops = [make_crop(p.rgb, lm, 40)[0] for p, lm in zip(shots, lms)]
+    shared = refine(m, s, crops, lms, init, res=40, iters=3, spp=1, share_expression=True)
+    np.testing.assert_array_equal(shared.expression[0], shared.expression[1])
+    assert shared.expression.shape == (2, m.n_expression) and np.isfinite(shared.history).all()
+    apart = refine(m, s, crops, lms, init, res=40, iters=3, spp=1)
+    assert np.abs(apart.expression[0] - apart.expression[1]).max() > 0
