@@ -11,7 +11,11 @@ trunk features of the template position x (section 7). Two measurements, on the 
    template position cannot tell them apart), next to the share of those vertices;
 2. **a larger field does not help**: o fitted by least squares on 6,000 compactly supported radial
    basis functions (Wendland C2, centres by farthest-point sampling of the template, support 2.5 x
-   1.5 x their spacing) instead of the network's features; style fraction of that field and of o.
+   1.5 x their spacing) instead of the network's features; style fraction of that field and of o;
+3. **a field of other coordinates does**: the same 6,000-RBF fit with the basis evaluated on the
+   template with the jaw opened, ``x + JAW_OPEN * J(x)``: J the face model's jawOpen blend shape
+   (exact per vertex), or D_S's own jawOpen field ``D_S(x, jawOpen = 1) - D_S(x, 0)`` (a function
+   of x alone, as a mesh-agnostic D_T would need).
 
 Writes results/dt_representation.md and .json.
 
@@ -38,6 +42,7 @@ from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa
 VALIDATION_SEED = 5000
 CONTACT_RADIUS, CONTACT_GEODESIC, CONTACT_BAND = 0.01, 0.04, 0.03
 N_RBF, RBF_SPACING = 6000, 1.5
+JAW_OPEN = 0.3
 
 
 def lip_contact(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -101,12 +106,21 @@ def main() -> int:
     contact = lip_contact(x, model.faces.numpy())
     near = cKDTree(x[contact]).query(x, distance_upper_bound=CONTACT_BAND)[0] < np.inf
     pts, _ = template("head", model)
-    Phi = rbf_basis(x, N_RBF)
-    A = (Phi.T @ Phi + 1e-6 * sp.eye(N_RBF)).tocsc()
+    e = torch.zeros(1, model.n_expression)
+    e[0, model.expression_names.index("jawOpen")] = 1.0
+    zero_id, zero_ex = torch.zeros(1, model.n_identity), torch.zeros(1, model.n_expression)
+    with torch.no_grad():
+        jaw_model = model(zero_id, e)[0].numpy().astype(np.float64) - x
+        ds0 = style_ds(load_style(STYLES[0]))
+        jaw_ds = (stylize(ds0, zero_id, e, pts) - stylize(ds0, zero_id, zero_ex, pts))[0].numpy().astype(np.float64)
+    bases = {}
+    for name, xin in ((f"RBF {N_RBF}", x), ("RBF, jaw-opened (model)", x + JAW_OPEN * jaw_model),
+                      ("RBF, jaw-opened (D_S)", x + JAW_OPEN * jaw_ds)):
+        Phi = rbf_basis(xin, N_RBF)
+        bases[name] = (Phi, (Phi.T @ Phi + 1e-6 * sp.eye(N_RBF)).tocsc())
     val = benchmark_faces(model, 3, VALIDATION_SEED)
     with torch.no_grad():
         faces = [model(f["identity"][None], f["expression"][None])[0].numpy().astype(np.float64) for f in val]
-    zero_id, zero_ex = torch.zeros(1, model.n_identity), torch.zeros(1, model.n_expression)
     res = {}
     for style in STYLES:
         st = load_style(style)
@@ -115,14 +129,15 @@ def main() -> int:
         o = (ex.mt - ex.ms).numpy().astype(np.float64)
         dd = (stylize(st.net, zero_id, zero_ex, pts) - stylize(ds, zero_id, zero_ex, pts))[0].numpy()
         err = np.linalg.norm(dd - o, axis=1)
-        rbf = Phi @ sla.spsolve(A, Phi.T @ o)
-        sf = {"offset": [], "shipped D_T": [], f"RBF {N_RBF}": []}
+        fields = {"offset": o, "shipped D_T": None}
+        fields.update({k: Phi @ sla.spsolve(A, Phi.T @ o) for k, (Phi, A) in bases.items()})
+        sf = {k: [] for k in fields}
         for f, t in zip(val, faces):
             d_gt = ground_truth(style, t, model).astype(np.float64) - t
             d_dt = (stylize(st.net, f["identity"][None], f["expression"][None], pts)
                     - stylize(ds, f["identity"][None], f["expression"][None], pts))[0].numpy()
-            for k, v in (("offset", o), ("shipped D_T", d_dt), (f"RBF {N_RBF}", rbf)):
-                sf[k].append(style_fraction(v, d_gt, skin))
+            for k, v in fields.items():
+                sf[k].append(style_fraction(d_dt if v is None else v, d_gt, skin))
         res[style] = {"miss_share_lip_contact": float(err[skin & near].sum() / err[skin].sum()),
                       "miss_share_eyes": float(err[skin & masks["eyes"]].sum() / err[skin].sum()),
                       "miss_relative": float(err[skin].sum() / np.linalg.norm(o, axis=1)[skin].sum()),
@@ -130,18 +145,19 @@ def main() -> int:
         print(style, {k: round(v, 3) for k, v in res[style].items()}, flush=True)
     cmd = "python scripts/dt_representation.py"
     doc = {"command": cmd, "seed": VALIDATION_SEED, "n_identities": 3, "contact_vertices": int(contact.sum()),
-           "skin_share_near_contact": float((skin & near).sum() / skin.sum()), "n_rbf": N_RBF,
+           "skin_share_near_contact": float((skin & near).sum() / skin.sum()), "n_rbf": N_RBF, "jaw_open": JAW_OPEN,
            "per_style": res, "wall_s": time.time() - t0, "machine": machine_info(), "versions": package_versions()}
     out = REPO / "results"
     atomic_write_text(out / "dt_representation.json", json.dumps(doc, indent=1))
-    keys = ["style_fraction offset", "style_fraction shipped D_T", f"style_fraction RBF {N_RBF}"]
+    keys = ["style_fraction offset", "style_fraction shipped D_T"] + [f"style_fraction {k}" for k in bases]
     md = ["# Where the shipped D_T misses the offset it distils (validation faces)", "",
           f"Generated by `{cmd}`; definitions in the script's docstring, versions and machine in "
           f"`dt_representation.json`. Seed {VALIDATION_SEED}, 3 identities x (neutral + one expression), true "
           f"coefficients. Lip contact: {int(contact.sum())} vertices; the skin within {CONTACT_BAND} of them is "
           f"{100 * doc['skin_share_near_contact']:.0f} % of the skin vertices.", "",
           "| style | D_T's miss, relative to o | share of the miss at the lip contact | at the eyes | style fraction: offset "
-          f"| shipped D_T | o on {N_RBF} RBFs |", "|---|---|---|---|---|---|---|"]
+          f"| shipped D_T | o on {N_RBF} RBFs | the same on the template with the jaw open {JAW_OPEN} (face model) "
+          "| (D_S's jawOpen field) |", "|---|---|---|---|---|---|---|---|---|"]
     for s in STYLES:
         r = res[s]
         md.append(f"| {s} | {r['miss_relative']:.3f} | {r['miss_share_lip_contact']:.2f} | {r['miss_share_eyes']:.2f} | "

@@ -112,21 +112,21 @@ def ciede(a_lin: np.ndarray, b_lin: np.ndarray) -> np.ndarray:
     return colour.delta_E(lab(a_lin), lab(b_lin), method="CIE 2000")
 
 
-def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=256):
+def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=256, truth=None):
+    """Relit PSNR / SSIM of ``fit_v`` + ``fit_alb`` against the truth under NOVEL_LIGHT; ``truth``: the
+    truth's relit render from an earlier call (it is the same for every fit of one case)."""
     from skimage.metrics import structural_similarity
 
-    fit_aligned, _ = align(fit_v[:NARROW], truth_v[:NARROW], scale=False)
     _, (s, R, t) = align(fit_v[:NARROW], truth_v[:NARROW], scale=False)
     fit_all = (R @ fit_v.T).T + t
-    imgs = {}
-    t_ref = None
-    for key, v, alb in (("truth", truth_v, truth_alb), ("fit", fit_all, fit_alb)):
-        ph = render_photo(cache, model, uvs, alb, np.zeros(model.n_identity), np.zeros(model.n_expression),
-                          size=size, jpeg_quality=100, spp=128, seed=3, verts_override=v, t_override=t_ref,
-                          **NOVEL_LIGHT)
-        t_ref = ph.t
-        imgs[key] = ph
-    tr, ft = imgs["truth"], imgs["fit"]
+
+    def relit(v, alb, t_ref=None):
+        return render_photo(cache, model, uvs, alb, np.zeros(model.n_identity), np.zeros(model.n_expression),
+                            size=size, jpeg_quality=100, spp=128, seed=3, verts_override=v, t_override=t_ref,
+                            **NOVEL_LIGHT)
+
+    tr = truth if truth is not None else relit(truth_v, truth_alb)
+    ft = relit(fit_all, fit_alb, tr.t)
     mask = face_mask(tr.landmarks, size) & tr.mask
     a, b = tr.linear, ft.linear
     sa, sb = linear_to_srgb(a), linear_to_srgb(b)
@@ -136,7 +136,7 @@ def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=2
     mse_g = ((sa - sbg)[mask] ** 2).mean()
     _, S = structural_similarity(sa, sb, channel_axis=-1, data_range=1.0, full=True)
     return {"psnr_db": float(10 * np.log10(1 / mse)), "psnr_gain_db": float(10 * np.log10(1 / mse_g)),
-            "gain": gain, "ssim": float(S.mean(-1)[mask].mean()), "mask_px": int(mask.sum())}, (sa, sb, mask)
+            "gain": gain, "ssim": float(S.mean(-1)[mask].mean()), "mask_px": int(mask.sum())}, (sa, sb, mask), tr
 
 
 def _save_photos(path: Path, truths) -> None:
@@ -275,11 +275,11 @@ def main() -> int:
         row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_contour)), float(np.mean(lm_inner))
         row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
         row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
-        rl, (sa, sb, m) = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
+        rl, (sa, sb, m), truth_relit = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
         row["relit"] = rl
         # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
-        row["relit_true_albedo_psnr_db"] = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb)[0]["psnr_db"]
-        row["relit_true_mesh_psnr_db"] = relight_scores(cache, model, uvs, v_true, alb, v_true, alb_fit)[0]["psnr_db"]
+        for key, (v_, a_) in (("relit_true_albedo_psnr_db", (v_fit, alb)), ("relit_true_mesh_psnr_db", (v_true, alb_fit))):
+            row[key] = relight_scores(cache, model, uvs, v_true, alb, v_, a_, truth=truth_relit)[0]["psnr_db"]
         row["photo_psnr_mask_db"] = [m_["psnr_mask_db"] for m_ in rec["metrics"]["photometric"]]
         rows.append(row)
         figs.append((c["name"], sa, sb))

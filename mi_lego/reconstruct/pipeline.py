@@ -66,9 +66,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0
-    if same_camera and len({ph.size for ph in photos}) > 1:
-        raise ReconstructError("same camera: the photos have different sizes "
-                               f"({', '.join(f'{w}x{h}' for w, h in sorted({ph.size for ph in photos}))}); "
+    sizes = sorted({ph.size for ph in photos})
+    if same_camera and len(sizes) > 1:
+        raise ReconstructError(f"same camera: the photos have different sizes ({', '.join(f'{w}x{h}' for w, h in sizes)}); "
                                "drop --same-camera or give photos of one size")
     torch.manual_seed(seed)
     model = model or FaceModel("head")
