@@ -77,28 +77,38 @@ def _local_map(W, src, dst, n_src, n_dst, r) -> np.ndarray:
     return A @ np.linalg.inv(B)
 
 
-def warp_rule(ms: np.ndarray, d: np.ndarray, t: np.ndarray, skin_faces: np.ndarray, skin: np.ndarray,
-              lm: np.ndarray, sigma: float = WARP_SIGMA) -> np.ndarray:
-    """``warp sigma``: (V, 3) float64 displacement for face ``t`` (V, 3); ``skin`` bool (V,) vertices
-    moved, ``skin_faces`` (F', 3) M_S's skin triangles, ``lm`` (68,) landmark vertex indices."""
-    import trimesh
-    from scipy.spatial import cKDTree
+class WarpRule:
+    """``warp sigma`` for one exemplar: ``ms``, ``d`` (V, 3) float64, ``skin_faces`` (F', 3) M_S's skin
+    triangles, ``skin`` bool (V,) vertices moved, ``lm`` (68,) landmark vertex indices. The exemplar's
+    mesh and the support tree are built once; calling it on a face ``t`` (V, 3) gives float64 (V, 3)."""
 
-    v = np.nonzero(skin)[0]
-    dist2 = ((t[v][:, None, :] - t[lm][None]) ** 2).sum(-1)
-    w = np.exp(-(dist2 - dist2.min(1, keepdims=True)) / (2 * sigma * sigma))
-    p = t[v] + (w / w.sum(1, keepdims=True)) @ (ms[lm] - t[lm])
-    moved = np.linalg.norm(d, axis=1) > 1e-7
-    out = np.zeros_like(d)
-    if not moved.any():
+    def __init__(self, ms: np.ndarray, d: np.ndarray, skin_faces: np.ndarray, skin: np.ndarray, lm: np.ndarray,
+                 sigma: float = WARP_SIGMA):
+        import trimesh
+        from scipy.spatial import cKDTree
+
+        self.ms, self.d, self.skin_faces, self.lm, self.sigma = ms, d, skin_faces, lm, sigma
+        self.v = np.nonzero(skin)[0]
+        moved = np.linalg.norm(d, axis=1) > 1e-7
+        self.tree = cKDTree(ms[moved]) if moved.any() else None
+        self.mesh = trimesh.Trimesh(ms, skin_faces, process=False)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        import trimesh
+
+        out = np.zeros_like(self.d)
+        if self.tree is None:
+            return out
+        v, lm = self.v, self.lm
+        dist2 = ((t[v][:, None, :] - t[lm][None]) ** 2).sum(-1)
+        w = np.exp(-(dist2 - dist2.min(1, keepdims=True)) / (2 * self.sigma * self.sigma))
+        p = t[v] + (w / w.sum(1, keepdims=True)) @ (self.ms[lm] - t[lm])
+        # only points within 0.1 of the style's support can land where d is not zero (a speed-up)
+        near = self.tree.query(p, distance_upper_bound=0.1)[0] < np.inf
+        cp, _, tri = trimesh.proximity.closest_point(self.mesh, p[near])
+        bc = trimesh.triangles.points_to_barycentric(self.mesh.triangles[tri], cp)
+        out[v[near]] = np.einsum("nk,nkj->nj", bc, self.d[self.skin_faces[tri]])
         return out
-    # only points within 0.1 of the style's support can land where d is not zero (a speed-up)
-    near = cKDTree(ms[moved]).query(p, distance_upper_bound=0.1)[0] < np.inf
-    mesh = trimesh.Trimesh(ms, skin_faces, process=False)
-    cp, _, tri = trimesh.proximity.closest_point(mesh, p[near])
-    bc = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], cp)
-    out[v[near]] = np.einsum("nk,nkj->nj", bc, d[skin_faces[tri]])
-    return out
 
 
 def main() -> int:
@@ -142,7 +152,8 @@ def main() -> int:
                      + np.einsum("nij,njk,nik->n", A, _moment(W, ms, ms), A))
             rel = np.clip(resid, 0, None) / (np.trace(_moment(W, d, d), axis1=1, axis2=2) + 1e-12)
             per_r[r] = (W, A - np.eye(3), np.asarray(W.sum(1)).ravel(), np.exp(-rel / GATE)[:, None])
-        Yw = np.stack([warp_rule(ms, d, t, skin_faces, skin, lm).ravel() for t in train])
+        warp = WarpRule(ms, d, skin_faces, skin, lm)
+        Yw = np.stack([warp(t).ravel() for t in train])
         Wlin = np.linalg.solve(X.T @ X + RIDGE * np.diag(np.r_[0.0, np.ones(X.shape[1] - 1)]), X.T @ Yw)
         rows: dict[str, list[float]] = {}
         for t, xv in zip(faces, Xv):
@@ -159,7 +170,7 @@ def main() -> int:
                 corr = np.einsum("nij,nj->ni", AI, diff - (W @ diff) / np.maximum(ws, 1e-12)[:, None])
                 cand[f"affine {r}"] = d + corr
                 cand[f"gated {r}"] = d + gate * corr
-            cand[f"warp {WARP_SIGMA}"] = warp_rule(ms, d, t, skin_faces, skin, lm)
+            cand[f"warp {WARP_SIGMA}"] = warp(t)
             cand[f"warp {WARP_SIGMA}, linear"] = (xv @ Wlin).reshape(-1, 3)
             for k, v in cand.items():
                 rows.setdefault(k, []).append(style_fraction(v, d_gt, masks["surface"]))
