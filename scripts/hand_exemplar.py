@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """A style whose exemplar was not made by the recipe ops: `exemplar init` + a hand-style edit
 (radial warps around landmarks, `mi_lego.face.edits.hand_style`), fine-tuned with the default
-config and judged on Table 1's held-out faces against the same warp applied to each of them.
+config, read out as ``mi-lego stylize`` does (the landmark warp, and per vertex for comparison) and judged on Table 1's held-out faces against the same warp applied to each of them.
 
 Writes results/hand_exemplar.md and .json (config, seed, versions, machine). Resumable: the
 fine-tune checkpoints into RUNS/dt.
@@ -40,6 +40,7 @@ def main() -> int:
     from mi_lego.lego.exemplars import init_exemplar, load_exemplar
     from mi_lego.lego.finetune import FinetuneConfig, finetune
     from mi_lego.lego.stylize import load_style, style_ds, stylize
+    from mi_lego.lego.warp import style_field
     from mi_lego.mesh import save_mesh
     from mi_lego.resources import config
 
@@ -69,21 +70,24 @@ def main() -> int:
     mk = dt_markers(model)
     ms, mt = ex.ms.numpy(), ex.mt.numpy()
     rows = []
+    warp = style.warp("head", model.neutral, model.faces, model)
     for f in benchmark_faces(model, args.n_identities):
         i, e = f["identity"][None], f["expression"][None]
         with torch.no_grad():
             t = model(i, e)[0]
-            d_lego = (stylize(style.net, i, e, model.neutral) - stylize(ds, i, e, model.neutral))[0].numpy()
+            d_vertex = style_field(style.net, ds, i, e, model.neutral)[0].numpy()
+            d_lego = style_field(style.net, ds, i, e, warp(t))[0].numpy()   # the shipped read-out
         d_gt = (hand_style(t, model.landmarks) - t).numpy()
         tv = t.numpy()
         d_dt = deformation_transfer(ms, faces, mt, tv, faces, mk, mk) - tv
         rows.append({"face": f["name"], **{k: style_fraction(d, d_gt, masks["surface"])
-                                           for k, d in (("lego", d_lego), ("offset", mt - ms), ("dt", d_dt))}})
+                                           for k, d in (("lego", d_lego), ("lego_vertex", d_vertex),
+                                                        ("offset", mt - ms), ("dt", d_dt))}})
     with torch.no_grad():
         rec = stylize(style.net, ex.identity, ex.expression, model.neutral)[0].numpy()
     diag = float(np.linalg.norm(mt.max(0) - mt.min(0)))
     summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "min": float(np.min([r[k] for r in rows]))}
-               for k in ("lego", "offset", "dt")}
+               for k in ("lego", "lego_vertex", "offset", "dt")}
     summary["exemplar_error_pct_diag"] = float(100 * np.linalg.norm(rec - mt, axis=1).mean() / diag)
     summary["exemplar_max_displacement_pct_diag"] = float(100 * np.linalg.norm(mt - ms, axis=1).max() / diag)
     cmd = "python scripts/hand_exemplar.py" + "".join(f" {a}" for a in sys.argv[1:])
@@ -103,7 +107,9 @@ def main() -> int:
           f"{HELD_OUT_SEED}, {args.n_identities} identities, neutral + one expression, true coefficients): the "
           "same warps around *its* landmarks.", "",
           "| method | style fraction, mean | lowest |", "|---|---|---|",
-          f"| LeGO (shipped method) | {s['lego']['mean']:.3f} | {s['lego']['min']:.3f} |",
+          f"| LeGO (shipped method: landmark-warp read-out) | {s['lego']['mean']:.3f} | {s['lego']['min']:.3f} |",
+          f"| LeGO, the style read at each vertex's own template point | {s['lego_vertex']['mean']:.3f} | "
+          f"{s['lego_vertex']['min']:.3f} |",
           f"| offset M_T - M_S | {s['offset']['mean']:.3f} | {s['offset']['min']:.3f} |",
           f"| Deformation Transfer | {s['dt']['mean']:.3f} | {s['dt']['min']:.3f} |", "",
           f"D_T(z_ref) is {s['exemplar_error_pct_diag']:.3f} % of the diagonal from M_T (mean per vertex; "

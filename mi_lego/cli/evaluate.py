@@ -37,6 +37,9 @@ def register(sub) -> None:
                                                   "(default: the shipped styles)")
     e.add_argument("--cached-only", action="store_true",
                    help="leave out LeGO variants whose fine-tune is not cached instead of fine-tuning them")
+    e.add_argument("--carry", default=None, metavar="TABLE1.json",
+                   help="with --cached-only: fill the cells left out from an earlier table1.json of the same "
+                        "benchmark (the page lists them and the run they come from)")
     e.add_argument("--scheduler", default=None,
                    help="a running dask scheduler (tcp://HOST:PORT), or 'sync' (in-process); default: a local cluster")
     e.add_argument("--workers", type=int, default=None, help="local cluster workers (default: the CPU count)")
@@ -59,7 +62,7 @@ def evaluate(args) -> int:
     cfg.clip = args.clip
     cfg.lego_dir = args.lego_dir
     res = run_table1(cfg, args.out, args.results, scheduler=args.scheduler, workers=args.workers,
-                     cached_only=args.cached_only, figures=not args.no_figures,
+                     cached_only=args.cached_only, figures=not args.no_figures, carry=args.carry,
                      command="mi-lego " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     where = args.results or args.out
     for m, s in res["summary"].items():

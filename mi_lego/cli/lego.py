@@ -69,6 +69,11 @@ def register(sub) -> None:
     p.add_argument("--neutral", action="store_true", help="drop the fitted expression")
     p.add_argument("--no-detail", action="store_true",
                    help="output D_T(c) only (the paper's output) instead of the target's own surface under the style")
+    p.add_argument("--transfer", default="warp", choices=("warp", "vertex", "auto"),
+                   help="where the target reads the style: where its surface lands on the exemplar once aligned "
+                        "by the landmarks (warp, default), or at each vertex's own template point (vertex); auto: "
+                        "warp for a target of the template's topology, else vertex (--no-detail: neither, the "
+                        "paper's D_T(c))")
     _add_encode(p)
     p.set_defaults(func=stylize)
 
@@ -254,7 +259,8 @@ def stylize(args) -> int:
     style = load_style(args.style)
     expr = torch.zeros(1, model.n_expression) if args.neutral else None
     r = stylize_target(args.target, style, args.template, model, expression=expr, frame=args.frame,
-                       encode=args.encode, mage=args.mage, detail=not args.no_detail)
+                       encode=args.encode, mage=args.mage, detail=not args.no_detail,
+                       transfer=args.transfer)
     save_mesh(args.out, r["verts"], r["faces"] if len(r["faces"]) else None)
     det = (f"; the target's surface on {100 * r['detail'].coverage:.0f} % of the skin" if r.get("detail") else "")
     print(f"stylize {args.target} with {style.name}: {r['fit'].method} RMS {r['fit'].rms:.5f}{det}; wrote {args.out} "

@@ -16,7 +16,9 @@ import numpy as np
 
 GROUP_TITLES = {"original": "original", "loop": "Loop-1", "simplified": "simplified 1/4",
                 "other": "other (isotropic, points)", "all": "all forms"}
-METHOD_TITLES = {"lego": "LeGO (shipped: geometric D_T + the target's surface)",
+METHOD_TITLES = {"lego": "LeGO (shipped: D_T + the target's surface, landmark-warp read-out)",
+                 "lego_vertex": "LeGO, the style read at each vertex's own template point",
+                 "lego_readback": "LeGO, read back at the true vertex positions (as Deformation Transfer is)",
                  "lego_no-detail": "LeGO, D_T(c) output (no target surface)",
                  "lego_paper": "LeGO, the paper's losses (vertex + render terms)",
                  "lego_paper-224": "the paper's losses, renders at 224 px (not 64)",

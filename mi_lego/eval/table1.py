@@ -6,9 +6,15 @@ Rows (:data:`METHODS`), each turning a target (any input form) into a stylized f
 ``head`` topology, and the same pipeline's unstylized face, both in the target's frame:
 
 - ``lego``: the shipped method, as ``mi-lego stylize`` runs it: the shipped D_T (geometric terms
-  only, the default ``configs/finetune.toml``), ``c`` MAGE's encoding of the target, and the
-  target's own surface carried over (:func:`mi_lego.lego.transport.with_detail`):
+  only, the default ``configs/finetune.toml``), ``c`` MAGE's encoding of the target, the
+  target's own surface carried over (:func:`mi_lego.lego.transport.with_detail`), and the style
+  read where that surface lands on the exemplar (:class:`mi_lego.lego.warp.LandmarkWarp`):
+  ``S(c) + s(x*)`` against ``S(c)``, ``s = D_T - D_S``;
+- ``lego_vertex``: the same, the style read at each vertex's own template point:
   ``S(c) + D_T(c) - D_S(c)`` against ``S(c)``;
+- ``lego_readback``: ``lego``'s output read back at the target's true head-topology positions
+  (closest points on ``S(c)``), exactly as ``dt`` is read back on remeshed inputs: the per-vertex
+  GT error of the two rows then measures the same thing (on the original topology it is ``lego``);
 - ``lego_no-detail``: the same D_T, the paper's output ``D_T(c)`` against ``D_S(c)``;
 - ``lego_paper``: the paper's losses (L_vert + CLIP / in / across / style through the 64 px
   rig; the styles shipped before the method issue), ``D_T(c)``;
@@ -46,11 +52,11 @@ from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
 
 #: The shipped method's fine-tune (geometric terms only, no renders): the default config.
 SHIPPED_CONFIG = config("finetune")
-METHODS = ("lego", "lego_no-detail", "lego_paper", "lego_paper-224", "lego_no-style", "lego_direct-style",
+METHODS = ("lego", "lego_vertex", "lego_readback", "lego_no-detail", "lego_paper", "lego_paper-224", "lego_no-style", "lego_direct-style",
            "lego_single-view", "lego_render-only", "dt", "offset_encoded", "offset_true", "span")
 #: The D_T each LeGO row uses (:func:`style_run`): ``shipped`` = mi_lego/assets/styles (the
 #: default config), the others fine-tuned with the paper's losses + an ablation.
-LEGO_VARIANT = {"lego": "shipped", "lego_no-detail": "shipped", "lego_paper": "none", "lego_paper-224": "paper-224",
+LEGO_VARIANT = {"lego": "shipped", "lego_vertex": "shipped", "lego_readback": "shipped", "lego_no-detail": "shipped", "lego_paper": "none", "lego_paper-224": "paper-224",
                 "lego_no-style": "no-style", "lego_direct-style": "direct-style",
                 "lego_single-view": "single-view", "lego_render-only": "render-only"}
 #: w_style of the shipped styles (mi_lego/assets/styles/README.md); new styles take 0.0015.
@@ -130,10 +136,14 @@ def _ds():
 
 
 @functools.lru_cache(maxsize=16)
-def _net(path: str):
+def _style(path: str):
     from ..lego.stylize import load_style
 
-    return load_style(path).net
+    return load_style(path)
+
+
+def _net(path: str):
+    return _style(path).net
 
 
 @functools.lru_cache(maxsize=8)
@@ -292,13 +302,28 @@ def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
         with torch.no_grad():
             a = stylize(_net(cfg["run"]), enc.identity, enc.expression, pts)[0]
             b = stylize(_ds(), enc.identity, enc.expression, pts)[0]
-        if method == "lego":  # the shipped pipeline: the target's own surface under the style
+        if method in ("lego", "lego_vertex", "lego_readback"):  # the shipped pipeline
             from ..lego.transport import with_detail
 
             f = t[f"{form}_f"]
             out, _ = with_detail(a, b, model.faces, enc.to_model(t[f"{form}_v"]), f if len(f) else None,
                                  _skin())
-            a, b = out, out - (a - b)  # S(c) + D_T(c) - D_S(c) against S(c)
+            surf = out - (a - b)                                       # S(c)
+            if method != "lego_vertex":                                # S(c) + s(x*) against S(c)
+                from ..lego.warp import style_field
+
+                xs = _style(cfg["run"]).warp("head", pts, model.faces, model)(surf)
+                with torch.no_grad():
+                    out = surf + style_field(_net(cfg["run"]), _ds(), enc.identity, enc.expression, xs)[0]
+            a, b = out, surf                                           # lego_vertex: S(c) + D_T(c) - D_S(c)
+        if method == "lego_readback" and form != "original":
+            from ..mesh.registration import closest_points
+
+            A, B = enc.to_target(a), enc.to_target(b)
+            fm = model.faces.numpy()
+            _, fi, bary = closest_points(t["verts"], B, fm)    # the true positions on LeGO's unstylized surface
+            back = lambda x: np.einsum("nk,nkd->nd", bary, x[fm[fi]]).astype(np.float32)  # noqa: E731
+            return back(A), back(B)
         return enc.to_target(a), enc.to_target(b)
     with torch.no_grad():
         face = model(enc.identity, enc.expression)[0].numpy()
@@ -579,8 +604,6 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
     between each encoder / identity score and the GT error across (style, method) rows.
     Missing task files (a failed task) leave their cells out.
     """
-    from .judges import spearman
-
     groups = {g: [f for f in fs if f in cfg.forms] for g, fs in FORM_GROUPS.items()}
     groups = {g: fs for g, fs in groups.items() if fs}
     groups["all"] = list(cfg.forms)
@@ -615,6 +638,20 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
         p = out / f"identity/{style}.json"
         if p.is_file():
             identity[style] = json.loads(p.read_text())
+    summary, corr = _summaries(cfg, groups, cells, identity)
+    errors = sorted({f"{r['face']}.{r['form']}: {r['error']}" for s in cfg.styles for m in cfg.methods
+                     if (out / f"rows/{s}.{m}.json").is_file()
+                     for r in json.loads((out / f"rows/{s}.{m}.json").read_text())["rows"] if "error" in r})
+    return {"config": asdict(cfg), "groups": groups, "cells": cells, "per_form": per_form, "sign": sign,
+            "target_errors": errors,
+            "expression": expression, "identity": identity, "summary": summary, "rank_correlation": corr}
+
+
+def _summaries(cfg: Table1Config, groups: dict, cells: dict, identity: dict) -> tuple[dict, dict]:
+    """``summary[method]`` (averages over styles) and ``rank_correlation`` (Spearman between each
+    encoder / identity score and the GT error across (style, method) rows)."""
+    from .judges import spearman
+
     summary = {}
     for m in cfg.methods:
         have = [s for s in cfg.styles if m in cells.get(s, {}) and "all" in cells[s][m]]
@@ -632,12 +669,51 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
         for judge in ("face_mean", "style_fraction"):
             ys = [cells[s][m]["original"][judge] if "original" in cells[s][m] else float("nan") for s, m in pairs]
             corr[f"{k} vs {judge}"] = spearman(xs, ys)
-    errors = sorted({f"{r['face']}.{r['form']}: {r['error']}" for s in cfg.styles for m in cfg.methods
-                     if (out / f"rows/{s}.{m}.json").is_file()
-                     for r in json.loads((out / f"rows/{s}.{m}.json").read_text())["rows"] if "error" in r})
-    return {"config": asdict(cfg), "groups": groups, "cells": cells, "per_form": per_form, "sign": sign,
-            "target_errors": errors,
-            "expression": expression, "identity": identity, "summary": summary, "rank_correlation": corr}
+    return summary, corr
+
+
+#: The facts of a Table 1 run that must match for a row to be carried from an earlier one.
+CARRY_KEYS = ("seed", "n_identities", "expressive", "forms", "expression_identities", "res", "encoder", "clip")
+
+
+def carry_rows(res: dict, cfg: Table1Config, previous: str | Path) -> list[str]:
+    """Fill the (style, method) cells this run left out (fine-tune not cached) from an earlier
+    ``table1.json`` of the same benchmark (same held-out faces, forms and judges), in place; the
+    summaries are recomputed. Returns the ``style/method`` cells carried. A different benchmark
+    raises :class:`Table1Error` (carrying would mix two tables)."""
+    prev_path = Path(previous)
+    try:
+        prev = json.loads(prev_path.read_text())
+        pc = prev["config"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise Table1Error(f"--carry {previous}: not a readable table1.json ({type(e).__name__}: {e})") from None
+    for k in CARRY_KEYS:
+        if pc.get(k) != getattr(cfg, k):
+            raise Table1Error(f"--carry {previous}: its {k} is {pc.get(k)!r}, this run's {getattr(cfg, k)!r}; rows "
+                              "of two different benchmarks cannot share a table")
+    judge_keys = {k for s in res["cells"].values() for c in s.values() for g in c.values() for k in g}
+    carried = []
+    for style in cfg.styles:
+        for m in cfg.methods:
+            if m in res["cells"].get(style, {}) or m not in prev.get("cells", {}).get(style, {}):
+                continue
+            cell = prev["cells"][style][m]
+            keys = {k for g in cell.values() for k in g}
+            if judge_keys and keys != judge_keys:
+                raise Table1Error(f"--carry {previous}: {style}/{m} has other judges ({sorted(keys ^ judge_keys)}); "
+                                  "recompute it instead")
+            res["cells"].setdefault(style, {})[m] = cell
+            for part in ("per_form", "sign", "expression"):
+                if m in prev.get(part, {}).get(style, {}):
+                    res.setdefault(part, {}).setdefault(style, {})[m] = prev[part][style][m]
+            if m in prev.get("identity", {}).get(style, {}) and style in res.get("identity", {}):
+                res["identity"][style][m] = prev["identity"][style][m]
+            carried.append(f"{style}/{m}")
+    res["summary"], res["rank_correlation"] = _summaries(cfg, res["groups"], res["cells"], res.get("identity", {}))
+    res["carried"] = {"from": str(previous), "finished": prev.get("provenance", {}).get("finished"),
+                      "command": prev.get("provenance", {}).get("command"), "cells": carried}
+    res["left_out"] = [c for c in res.get("left_out", []) if c not in carried]
+    return carried
 
 
 #: Mouth and eye blend shapes, whose displacement ratio the method issue bounds.
@@ -666,13 +742,15 @@ def _uncached(cfg: Table1Config, ft_dir: Path) -> list[str]:
 
 def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = None, *, scheduler: str | None = None,
                workers: int | None = None, progress: bool = True, cached_only: bool = False,
-               figures: bool = True, command: str = "") -> dict:
+               figures: bool = True, command: str = "", carry: str | Path | None = None) -> dict:
     """Compute Table 1 into ``out`` (task files, resumable) and write ``table1.json`` / ``.md``
     (+ ``table1_grid.png``, ``table1_errors.png`` when ``figures``) into ``results`` (default ``out``).
 
     ``scheduler`` / ``workers``: see :func:`mi_lego.batch.run_tasks` (``None``: a local cluster
     sized to the machine). ``cached_only``: leave out the (style, LeGO variant) cells whose
-    fine-tune is not cached yet instead of fine-tuning them. Returns the assembled dict (failed tasks listed under
+    fine-tune is not cached yet instead of fine-tuning them; ``carry``: an earlier ``table1.json``
+    of the same benchmark whose cells fill those left out (:func:`carry_rows`; the page says which
+    and from when). Returns the assembled dict (failed tasks listed under
     ``failed``; their cells are missing, the rest is reported).
     """
     import time
@@ -696,6 +774,8 @@ def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = 
     res["residuals"] = {s: span_residual(_exemplar(s).mt, _model(), _exemplar(s).expression) for s in cfg.styles}
     res["failed"] = {k: r.error for k, r in man.failed.items()}
     res["left_out"] = dropped
+    carried = carry_rows(res, cfg, carry) if carry else []
+    res["judges_version"] = JUDGES_VERSION
     res["provenance"] = {"command": command, "seed": cfg.seed, "wall_s": time.time() - t0,
                          "task_seconds": sum(r.wall_s or 0 for r in man.tasks.values() if r.status == "done"),
                          "versions": package_versions(), "machine": machine_info(),
@@ -706,8 +786,12 @@ def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = 
             f"`provenance`.",
             f"Wall time {res['provenance']['wall_s'] / 60:.1f} min on {man.scheduler}; task time this run "
             f"{res['provenance']['task_seconds'] / 60:.1f} min (cached tasks not counted)."]
-    if dropped:
-        prov.append(f"Left out (fine-tune not cached when this ran): {', '.join(dropped)}.")
+    if carried:
+        prov.append(f"Carried unchanged from `{carry}` (the run finished {res['carried']['finished']}, same held-out "
+                    f"faces, forms and judges; their D_T are not cached here and did not change): "
+                    f"{', '.join(carried)}.")
+    if res["left_out"]:
+        prov.append(f"Left out (fine-tune not cached when this ran): {', '.join(res['left_out'])}.")
     if res["target_errors"]:
         prov.append("Targets left out: " + "; ".join(res["target_errors"]))
     if res["failed"]:

@@ -23,7 +23,8 @@ import torch
 from ..io import atomic_path, atomic_write_text
 from ..mesh import save_mesh
 from ..resources import scene
-from .stylize import STYLE_ASSETS, Style, StyleError, animate, load_style, render_front, stylize, template
+from .stylize import (STYLE_ASSETS, Style, StyleError, animate, load_style, render_front, stylize,  # noqa: F401
+                      stylize_target, template)
 
 #: The two shipped styles the demo shows (the most visible edits: several features, the cranium).
 DEMO_STYLES = ("caricature", "big_cranium")
@@ -175,8 +176,11 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike | S
         for s in loaded:
             sdir = out / _safe(s.name)
             sdir.mkdir(exist_ok=True)
-            fit = fits[name]
-            sv = stylize(s.net, fit.identity, fit.expression, pts)
+            # the shipped pipeline (mi-lego stylize): the target's surface, the style read by the
+            # landmark warp (per vertex for a style without exemplar coefficients, e.g. the D_S fallback)
+            transfer = "warp" if "identity_ref" in s.meta else "vertex"
+            sv = stylize_target((np.asarray(v), None if f is None else np.asarray(f)), s, tk, model,
+                                transfer=transfer, fit=fits[name])["verts"][None]
             save_mesh(sdir / f"{name}.obj", sv[0], faces)
             r = Renderer(scene("eval"), faces, res=res, spp=spp, sppc=1)
             with torch.no_grad():

@@ -140,6 +140,9 @@ class FinetuneConfig:
     extra_only: bool = False               # with extra_width: the old SIREN neurons get no updates (D_S's trunk features
                                            # stay exact; under transfer_loss = "linear", which also fixes FiLM and re-solves
                                            # the read-outs, D_T(z) - D_S(z) is then one field for every z)
+    style_jaw: float = 0.0                 # with extra_width: > 0 makes the new neurons read the template with the
+                                           # jaw opened by this much of D_S's jawOpen field (x + k J(x)), so the
+                                           # style can differ between the touching lips (docs/lego.md section 7)
     skip_renders: bool = False             # true: no renders / embeddings (needs w_clip = w_in = w_across = w_id = 0)
     # -- the divergence guard (check_divergence) ---------------------------------------------------
     guard_warmup: int = 5                  # iterations before the guard looks (Adam's first steps may wobble)
@@ -170,6 +173,8 @@ class FinetuneConfig:
             raise ConfigError(f"transfer_style_weight must be > 0, got {self.transfer_style_weight}")
         if self.extra_width < 0 or (self.extra_only and self.extra_width == 0):
             raise ConfigError(f"extra_width must be >= 0 (and > 0 with extra_only), got {self.extra_width}")
+        if self.style_jaw < 0 or (self.style_jaw > 0 and self.extra_width == 0):
+            raise ConfigError(f"style_jaw must be >= 0, and needs extra_width > 0, got {self.style_jaw}")
         if self.transfer_loss == "linear" and self.transfer_samples < 2:
             raise ConfigError("transfer_samples must be >= 2 for transfer_loss = 'linear'")
         if self.guard_warmup < 0 or not self.guard_rise > 1:
@@ -213,8 +218,13 @@ def make_dt(ds: torch.nn.Module, trainable: str = "deform") -> tuple[torch.nn.Mo
     return dt, [p for p in dt.parameters() if p.requires_grad]
 
 
-def widen_net(ds: torch.nn.Module, extra: int, seed: int = 0) -> torch.nn.Module:
+def widen_net(ds: torch.nn.Module, extra: int, seed: int = 0, style_jaw: float = 0.0,
+              jaw_latent: torch.Tensor | None = None) -> torch.nn.Module:
     """A copy of D_S whose SIREN has ``extra`` more neurons per layer and the same outputs.
+
+    ``style_jaw > 0``: the new neurons read ``x + style_jaw J(x)``, J D_S's displacement along the
+    latent direction ``jaw_latent`` float32 (latent_dim,) (the jawOpen blend shape's:
+    :func:`jaw_latent`); needs a D_S linear in z (``film_out``, FiLM off).
 
     The old neurons keep their weights and read no new neuron (those weights are zero at the
     start), so the old trunk features ``h(x)`` are unchanged; the new neurons get the SIREN
@@ -230,7 +240,8 @@ def widen_net(ds: torch.nn.Module, extra: int, seed: int = 0) -> torch.nn.Module
     W0, W1, n_l = old.width, old.width + int(extra), len(old.layers)
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        dt = SurfaceDeformationNet(dataclasses.replace(ds.config, width=W1))
+        dt = SurfaceDeformationNet(dataclasses.replace(ds.config, width=W1, style_jaw=float(style_jaw),
+                                                       style_from=W0 if style_jaw else 0))
     dt.shape_map.load_state_dict(ds.shape_map.state_dict())
     dt.exp_map.load_state_dict(ds.exp_map.state_dict())
     new = dt.deform
@@ -261,7 +272,22 @@ def widen_net(ds: torch.nn.Module, extra: int, seed: int = 0) -> torch.nn.Module
             t = getattr(fb, name)
             t.zero_()
             t[rows] = getattr(fa, name)
+        if style_jaw:
+            if old.out_hyper is None or jaw_latent is None:
+                raise ConfigError("style_jaw needs a D_S linear in z (film_out) and the jawOpen latent direction")
+            hw, dz = old.out_hyper.weight.double(), jaw_latent.double().reshape(-1)
+            new.jaw_field.copy_(torch.cat([(hw[:3 * W0].view(3, W0, -1) @ dz).T,
+                                           (hw[3 * W0:] @ dz)[None]]).float())
     return dt.train()
+
+
+def jaw_latent(ds: torch.nn.Module, model) -> torch.Tensor:
+    """D_S's latent direction of the jawOpen blend shape: ``z(0, jawOpen = 1) - z(0, 0)`` float32 (latent_dim,)."""
+    e = torch.zeros(2, model.n_expression)
+    e[0, model.expression_names.index("jawOpen")] = 1.0
+    with torch.no_grad():
+        z = ds.latent(torch.zeros(2, model.n_identity), e)
+    return z[0] - z[1]
 
 
 def _freeze_old_neurons(dt: torch.nn.Module, width: int) -> None:
@@ -517,7 +543,8 @@ def setup(cfg: FinetuneConfig, out: str | Path, *, resume: bool = False, ds=None
         ds_ref = ds.deform_points(points, z_ref)[0]
     dt, params = make_dt(ds, cfg.trainable)
     if cfg.extra_width > 0:
-        dt = widen_net(ds, cfg.extra_width, seed=cfg.seed)
+        dt = widen_net(ds, cfg.extra_width, seed=cfg.seed, style_jaw=cfg.style_jaw,
+                       jaw_latent=jaw_latent(ds, model) if cfg.style_jaw else None)
         for name, p in dt.named_parameters():
             p.requires_grad_(cfg.trainable == "all" or name.startswith("deform."))
         params = [p for p in dt.parameters() if p.requires_grad]

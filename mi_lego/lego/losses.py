@@ -266,9 +266,7 @@ class TransferLoss:
 def _trunk_features(net, points: torch.Tensor) -> torch.Tensor:
     """``[h(x), 1]`` float64 (V, width + 1): the SIREN trunk features of a deformation net with FiLM
     off (``gamma = beta = 0``), the basis its output layers read out."""
-    h = points
-    for layer in net.layers:
-        h = torch.sin(net.omega0 * layer(h))
+    h = net.trunk_features(points)
     return torch.cat([h, torch.ones(len(h), 1, dtype=h.dtype, device=h.device)], 1).double()
 
 

@@ -54,6 +54,27 @@ class Style:
     name: str
     meta: dict = field(default_factory=dict)
     path: Path | None = None
+    warps: dict = field(default_factory=dict, repr=False)   # LandmarkWarp per template, built on first use
+
+    def reference(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The exemplar's coefficients ``(identity (1, n_id), expression (1, n_exp))`` from the meta."""
+        try:
+            return (torch.tensor(self.meta["identity_ref"], dtype=torch.float32)[None],
+                    torch.tensor(self.meta["expression_ref"], dtype=torch.float32)[None])
+        except (KeyError, TypeError, ValueError):
+            raise StyleError(f"style {self.name}: its checkpoint records no exemplar coefficients "
+                             "(identity_ref / expression_ref); use transfer='vertex' (--transfer vertex)") from None
+
+    def warp(self, tmpl: str, points: torch.Tensor, faces: torch.Tensor, model):
+        """The :class:`~mi_lego.lego.warp.LandmarkWarp` of this style on a template (cached)."""
+        if tmpl not in self.warps:
+            from .transport import skin_mask
+            from .warp import LandmarkWarp
+
+            ident, expr = self.reference()
+            self.warps[tmpl] = LandmarkWarp(style_ds(self), model, ident, expr, points, faces,
+                                            skin_mask(points, model))
+        return self.warps[tmpl]
 
 
 def load_style(path: str | os.PathLike) -> Style:
@@ -120,9 +141,16 @@ def stylize(net: torch.nn.Module, identity: torch.Tensor, expression: torch.Tens
     return torch.cat([net.deform_points(points, z[i:i + chunk]) for i in range(0, z.shape[0], chunk)])
 
 
+#: How a target reads the style field: ``warp`` (default) where its surface lands on the exemplar
+#: once aligned by the landmarks (:mod:`mi_lego.lego.warp`), ``vertex`` at its own template point,
+#: ``auto`` ``warp`` for a target of the template's own topology (its vertices are then known
+#: exactly) and ``vertex`` otherwise (docs/lego.md section 7: what each costs on Table 1).
+TRANSFERS = ("warp", "vertex", "auto")
+
+
 def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model=None, fit_config=None,
                    expression: torch.Tensor | None = None, frame: str = "model", encode: str = "auto",
-                   mage=None, detail: bool = True) -> dict[str, Any]:
+                   mage=None, detail: bool = True, transfer: str = "warp", fit: FitResult | None = None) -> dict[str, Any]:
     """Stylize one target: encode its coefficients ``c``, then ``D_T`` on the template.
 
     Args:
@@ -137,13 +165,23 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
             ``D_T(c') + S(c) - D_S(c)`` (:mod:`mi_lego.lego.transport`; ``c'`` the output's
             coefficients: ``c`` with ``expression`` when given); False: ``D_T(c')`` only, the paper's
             output, which loses what the coefficients cannot express.
-    Returns ``{"verts": (N, 3), "faces": (F, 3), "fit": FitResult, "detail": Detail | None}``.
+        transfer: with ``detail``: ``warp`` (default) reads the style ``s = D_T - D_S`` where the
+            target's surface lands on the exemplar once aligned by the 68 landmarks
+            (:class:`mi_lego.lego.warp.LandmarkWarp`): ``S(c) + D_S(c') - D_S(c) + s(x*)``;
+            ``vertex`` reads it at each vertex's own template point: ``D_T(c') + S(c) - D_S(c)``;
+            ``auto``: ``warp`` for a target of the template's own topology, else ``vertex``
+            (:data:`TRANSFERS`).
+        fit: the target's coefficients when already computed (a :class:`FitResult` of this target).
+    Returns ``{"verts": (N, 3), "faces": (F, 3), "fit": FitResult, "detail": Detail | None,
+    "transfer": the read-out used ("warp" / "vertex"; None without detail)}``.
     """
     from ..face import FaceModel
 
+    if transfer not in TRANSFERS:
+        raise StyleError(f"transfer must be one of {', '.join(TRANSFERS)}, got {transfer!r}")
     model = model or FaceModel("head")
     v_in, f_in = _target_arrays(target)
-    fit = fit_coefficients((v_in, f_in), model, fit_config, encode, mage)
+    fit = fit if fit is not None else fit_coefficients((v_in, f_in), model, fit_config, encode, mage)
     pts, faces = template(tmpl, model)
     expr = fit.expression if expression is None else expression
     with torch.no_grad():
@@ -158,13 +196,26 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
         ds = style_ds(style)
         with torch.no_grad():
             base = stylize(ds, fit.identity, fit.expression, pts)[0]      # D_S(c), the fit's face
-        surf, det = with_detail(base, base, faces, fit.to_model_frame(v_in), f_in, skin_mask(pts, model))
-        v = v + (surf - base)                                             # D_T(c') + S(c) - D_S(c)
+        from .transport import same_topology
+
+        v_model = fit.to_model_frame(v_in)
+        surf, det = with_detail(base, base, faces, v_model, f_in, skin_mask(pts, model))
+        if transfer == "auto":
+            transfer = "warp" if same_topology(v_model, f_in, faces, len(pts)) else "vertex"
+        if transfer == "warp":
+            from .warp import style_field
+
+            xs = style.warp(str(tmpl), pts, faces, model)(surf)
+            with torch.no_grad():
+                moved = stylize(ds, fit.identity, expr, pts)[0] - base         # D_S(c') - D_S(c)
+                v = surf + moved + style_field(style.net, ds, fit.identity, expr, xs)[0]
+        else:
+            v = v + (surf - base)                                         # D_T(c') + S(c) - D_S(c)
     if frame == "target":
         v = torch.from_numpy(fit.from_model_frame(v.numpy()))
     elif frame != "model":
         raise StyleError(f"frame must be 'model' or 'target', got {frame!r}")
-    return {"verts": v, "faces": faces, "fit": fit, "detail": det}
+    return {"verts": v, "faces": faces, "fit": fit, "detail": det, "transfer": transfer if detail else None}
 
 
 def style_ds(style: Style) -> torch.nn.Module:

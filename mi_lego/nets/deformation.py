@@ -16,6 +16,13 @@ parameters). Two lean alternatives, chosen by ``conditioning``:
   ``z`` like the 3DMM is linear in its coefficients.
 
 The last layer is zero-initialised: the deformation is the identity at init.
+
+**Jaw-opened style input** (``style_jaw > 0``, a widened D_T only: ``style_from`` = D_S's width).
+The neurons from index ``style_from`` on read ``x + style_jaw * J(x)`` instead of ``x``, with
+``J(x) = [h_0(x), 1] @ jaw_field`` D_S's own jawOpen displacement (``h_0`` the trunk of the first
+``style_from`` neurons, FiLM off; ``jaw_field`` float32 (style_from + 1, 3), a buffer). A field of
+the template position cannot give the upper and lower lip different displacements where they
+touch (0.01 apart in space); on the jaw-opened template they are apart (docs/lego.md section 7).
 """
 
 from __future__ import annotations
@@ -50,10 +57,16 @@ class DeformationNet(nn.Module):
     """
 
     def __init__(self, latent_dim: int = 320, width: int = 128, n_hidden: int = 3, omega0: float = 30.0,
-                 conditioning: str = "film", film_hidden: int = 256):
+                 conditioning: str = "film", film_hidden: int = 256, style_jaw: float = 0.0, style_from: int = 0):
         super().__init__()
         if conditioning not in CONDITIONINGS:
             raise ValueError(f"conditioning must be one of {CONDITIONINGS}, got {conditioning!r}")
+        self.style_jaw, self.style_from = float(style_jaw), int(style_from)
+        if self.style_jaw and (conditioning == "concat" or not 0 < self.style_from < width):
+            raise ValueError(f"style_jaw needs a FiLM conditioning and 0 < style_from < width, got {conditioning!r}, "
+                             f"style_from {style_from}, width {width}")
+        if self.style_jaw:  # set by widen_net from D_S's read-out of the jawOpen latent direction
+            self.register_buffer("jaw_field", torch.zeros(self.style_from + 1, 3))
         self.latent_dim, self.width, self.omega0 = int(latent_dim), int(width), float(omega0)
         self.conditioning = conditioning
         in_dim = 3 + (self.latent_dim if conditioning == "concat" else 0)
@@ -78,6 +91,33 @@ class DeformationNet(nn.Module):
             with torch.no_grad():  # start near the plain SIREN; z learns to modulate it
                 last.weight.mul_(0.1)
                 last.bias.zero_()
+
+    def jaw(self, points: torch.Tensor) -> torch.Tensor:
+        """``J(x)``: D_S's jawOpen displacement at ``points`` (..., 3) -> (..., 3) (``style_jaw > 0`` only)."""
+        k, h = self.style_from, points
+        for layer in self.layers:  # the old neurons read no style neuron (widen_net)
+            h = torch.sin(self.omega0 * (h @ layer.weight[:k, :h.shape[-1]].T + layer.bias[:k]))
+        return h @ self.jaw_field[:k] + self.jaw_field[k]
+
+    def _inputs(self, points: torch.Tensor) -> torch.Tensor | None:
+        """The style neurons' input ``x + style_jaw J(x)``, None without a jaw-opened input."""
+        return points + self.style_jaw * self.jaw(points) if self.style_jaw else None
+
+    def _first_features(self, points: torch.Tensor) -> torch.Tensor:
+        """The first layer's features with FiLM off: float32 (N, width)."""
+        layer, xs = self.layers[0], self._inputs(points)
+        pre = layer(points)
+        if xs is not None:
+            k = self.style_from
+            pre = torch.cat([pre[..., :k], xs @ layer.weight[k:].T + layer.bias[k:]], -1)
+        return torch.sin(self.omega0 * pre)
+
+    def trunk_features(self, points: torch.Tensor) -> torch.Tensor:
+        """``h(x)`` float32 (N, width) with FiLM off (gamma = beta = 0): what the output layers read."""
+        h = self._first_features(points)
+        for layer in self.layers[1:]:
+            h = torch.sin(self.omega0 * layer(h))
+        return h
 
     def forward(self, points: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Deform points.
@@ -105,14 +145,19 @@ class DeformationNet(nn.Module):
                 h = torch.sin(w * layer(h))
         else:
             mod = self.film(z).view(B, len(self.layers), 2, self.width)
-            h = points
+            h, xs = points, self._inputs(points)
             for i, layer in enumerate(self.layers):
                 # sin(w (1 + gamma) (W h + b) + beta), with the per-latent scale folded into W and b:
                 # one batched matmul + one sin per layer (the elementwise passes dominate on CPU).
                 scale = w * (1.0 + mod[:, i, 0])                              # (B, width)
                 shift = scale * layer.bias + mod[:, i, 1]                     # (B, width)
                 weight = layer.weight[None] * scale[:, :, None]               # (B, width, in)
-                pre = torch.baddbmm(shift[:, None], h, weight.transpose(1, 2))
+                if i == 0 and xs is not None:  # the style neurons read the jaw-opened template
+                    k = self.style_from
+                    pre = torch.cat([torch.baddbmm(shift[:, None, :k], h, weight[:, :k].transpose(1, 2)),
+                                     torch.baddbmm(shift[:, None, k:], xs, weight[:, k:].transpose(1, 2))], -1)
+                else:
+                    pre = torch.baddbmm(shift[:, None], h, weight.transpose(1, 2))
                 h = torch.sin(pre) if torch.is_grad_enabled() else pre.sin_()  # in place: inference only
         if self.out_hyper is None:
             offset = self.out(h)

@@ -31,6 +31,8 @@ class NetConfig:
     omega0: float = 30.0
     conditioning: str = "film"
     film_hidden: int = 256
+    style_jaw: float = 0.0      # > 0: a D_T whose style neurons (from style_from) read the jaw-opened template
+    style_from: int = 0
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "NetConfig":
@@ -52,7 +54,7 @@ class SurfaceDeformationNet(nn.Module):
         self.shape_map = MappingNet(cfg.n_identity, cfg.shape_hidden, cfg.z_shape)
         self.exp_map = MappingNet(cfg.n_expression, cfg.exp_hidden, cfg.z_exp)
         self.deform = DeformationNet(cfg.z_shape + cfg.z_exp, cfg.width, cfg.n_hidden, cfg.omega0,
-                                     cfg.conditioning, cfg.film_hidden)
+                                     cfg.conditioning, cfg.film_hidden, cfg.style_jaw, cfg.style_from)
 
     @property
     def latent_dim(self) -> int:

@@ -16,7 +16,7 @@ from mi_lego.batch import run_tasks
 
 
 def tiny() -> T.Table1Config:
-    return T.Table1Config(styles=["big_eyes"], methods=["lego", "lego_no-detail", "dt", "offset_encoded", "offset_true",
+    return T.Table1Config(styles=["big_eyes"], methods=["lego", "lego_vertex", "lego_readback", "lego_no-detail", "dt", "offset_encoded", "offset_true",
                                                         "span"],
                           forms=["original", "simplified"], n_identities=2, expressive=False, dlib=False,
                           encoder_scores=False, expression_identities=1)
@@ -41,13 +41,46 @@ def test_judges_rank_the_methods_sensibly(sync_table):
     assert sync_table["cells"]["big_eyes"]["offset_true"]["all"]["n"] == 2
     e = sync_table["expression"]["big_eyes"]["lego"]
     assert e["ratio_min"] > 0 and len(e["lip_gap"]) == 3
-    # the shipped pipeline keeps the target's surface: the same style displacement as D_T(c) alone,
-    # a GT error that is the style error only on the original topology, and a closer surface on both
-    lego, plain = s["lego"], s["lego_no-detail"]
-    assert abs(lego["all"]["style_fraction"] - plain["all"]["style_fraction"]) < 1e-4
-    assert lego["original"]["face_mean"] < 0.3 * plain["original"]["face_mean"]
-    for g in ("original", "simplified"):
-        assert lego[g]["surface_mean"] < 0.5 * plain[g]["surface_mean"], g
+    # the shipped pipeline keeps the target's surface: read at the vertex, the same style displacement
+    # as D_T(c) alone, a GT error that is the style error only on the original topology, and a closer
+    # surface on both; the landmark-warp read-out changes the style displacement, not the surface
+    lego, vert, plain = s["lego"], s["lego_vertex"], s["lego_no-detail"]
+    assert abs(vert["all"]["style_fraction"] - plain["all"]["style_fraction"]) < 1e-4
+    assert abs(lego["all"]["style_fraction"] - vert["all"]["style_fraction"]) > 1e-4
+    assert lego["all"]["style_fraction"] > 0.5
+    # read back at the true positions (as DT is): the same on the original topology, and on the
+    # remeshed input the per-vertex error loses the encoding's tangential sliding
+    back = s["lego_readback"]
+    assert back["original"] == lego["original"]
+    assert back["simplified"]["face_mean"] < 0.7 * lego["simplified"]["face_mean"]
+    for row in (lego, vert):
+        assert row["original"]["face_mean"] < 0.3 * plain["original"]["face_mean"]
+        for g in ("original", "simplified"):
+            assert row[g]["surface_mean"] < 0.5 * plain[g]["surface_mean"], g
+
+
+def test_carry_fills_left_out_rows_from_the_same_benchmark_only(sync_table, tmp_path):
+    import copy
+
+    prev = tmp_path / "table1.json"
+    prev.write_text(json.dumps({**sync_table, "provenance": {"finished": "then", "command": "x"}}))
+    cfg = tiny()
+    res = copy.deepcopy(sync_table)
+    for part in ("cells", "per_form", "sign"):
+        del res[part]["big_eyes"]["dt"]
+    res["summary"].pop("dt")
+    res["left_out"] = ["big_eyes/dt"]
+    assert T.carry_rows(res, cfg, prev) == ["big_eyes/dt"]
+    assert res["cells"]["big_eyes"]["dt"] == sync_table["cells"]["big_eyes"]["dt"]
+    assert res["summary"]["dt"] == sync_table["summary"]["dt"] and res["left_out"] == []
+    assert res["carried"]["finished"] == "then"
+    other = tiny()
+    other.seed = 1
+    with pytest.raises(T.Table1Error, match="seed"):
+        T.carry_rows(copy.deepcopy(sync_table), other, prev)
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(T.Table1Error, match="not a readable"):
+        T.carry_rows(copy.deepcopy(sync_table), cfg, tmp_path / "bad.json")
 
 
 def _kill_one_worker_after(out, n_records: int, done: list) -> None:

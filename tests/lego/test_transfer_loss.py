@@ -138,6 +138,44 @@ def test_widen_net_keeps_the_outputs(make_ds):
         assert torch.allclose(dt(pts, ident, expr), ds(pts, ident, expr), atol=1e-6)
 
 
+def test_jaw_opened_style_neurons_read_ds_jaw_field_and_keep_the_outputs(make_ds, tmp_path):
+    """style_jaw: the new neurons read x + k J(x), J D_S's displacement along the jaw latent; at
+    widening the outputs are D_S's, after an update only the style neurons change them, and the
+    checkpoint round-trips the jaw field."""
+    from mi_lego.lego.finetune import widen_net
+    from mi_lego.nets import load_checkpoint, save_checkpoint
+
+    ds = _linear_ds(make_ds).eval()
+    dz = torch.randn(ds.latent_dim, generator=torch.Generator().manual_seed(3))
+    dt = widen_net(ds, 6, style_jaw=0.3, jaw_latent=dz).eval()
+    pts = torch.rand(40, 3) - 0.5
+    ident, expr = torch.randn(2, 100), torch.rand(2, 53)
+    z0 = ds.latent(ident, expr)
+    with torch.no_grad():
+        jaw_ref = ds.deform_points(pts, z0[:1] + dz[None]) - ds.deform_points(pts, z0[:1])
+        assert torch.allclose(dt.deform.jaw(pts), jaw_ref[0], atol=1e-5)
+        assert torch.allclose(dt(pts, ident, expr), ds(pts, ident, expr), atol=1e-6)
+        k = ds.deform.width
+        plain = widen_net(ds, 6, style_jaw=0.0).eval()
+        for net in (dt, plain):   # the same read-out of the style neurons
+            net.deform.out.weight[:, k:] = 0.1
+        # the jaw-opened input changes the style neurons' features, not the old ones
+        h_j, h_p = dt.deform.trunk_features(pts), plain.deform.trunk_features(pts)
+        assert torch.allclose(h_j[:, :k], h_p[:, :k], atol=1e-6)
+        assert float((h_j[:, k:] - h_p[:, k:]).abs().max()) > 1e-3
+        xs = pts + 0.3 * dt.deform.jaw(pts)
+        first = dt.deform.layers[0]   # the style neurons' first layer reads the jaw-opened points
+        assert torch.allclose(dt.deform._first_features(pts)[:, k:],
+                              torch.sin(dt.deform.omega0 * (xs @ first.weight[k:].T + first.bias[k:])), atol=1e-5)
+        assert not torch.allclose(dt(pts, ident, expr), ds(pts, ident, expr), atol=1e-4)
+    save_checkpoint(tmp_path / "dt.pt", dt)
+    back = load_checkpoint(tmp_path / "dt.pt")[0].eval()
+    with torch.no_grad():
+        assert torch.equal(back(pts, ident, expr), dt(pts, ident, expr))
+    with pytest.raises(Exception, match="jawOpen latent direction"):
+        widen_net(ds, 6, style_jaw=0.3)
+
+
 def test_linear_transfer_is_the_exact_expectation_of_the_offset_error(make_ds):
     from mi_lego.lego.finetune import widen_net
 

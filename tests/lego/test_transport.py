@@ -109,7 +109,8 @@ def test_stylize_target_keeps_the_target(faces_and_target):
     from mi_lego.lego.stylize import Style, stylize_target, style_ds
 
     m, base, target, tv, tf = faces_and_target
-    ds = Style(style_ds(Style(None, "x")), "ds")
+    ref = {"identity_ref": [0.0] * m.n_identity, "expression_ref": [0.0] * m.n_expression}
+    ds = Style(style_ds(Style(None, "x")), "ds", ref)   # the default warp read-out needs the exemplar's coefficients
     r = stylize_target((target.astype(np.float32), m.faces.numpy()), ds, "head", m, frame="target")
     np.testing.assert_allclose(r["verts"].numpy(), target, atol=2e-5)
     plain = stylize_target((target.astype(np.float32), m.faces.numpy()), ds, "head", m, frame="target", detail=False)

@@ -143,7 +143,9 @@ def test_stylize_and_fit_encode_with_a_coefficients_mage(narrow_model, tmp_path)
 
     style = Style(FaceNet(), "face")
     out = stylize_target((moved, narrow_model.faces.numpy()), style, "narrow", narrow_model, encode="mage",
-                         mage=m, frame="target")
+                         mage=m, frame="target", transfer="vertex")   # no D_S / exemplar behind this 'style'
+    with pytest.raises(StyleError, match="exemplar coefficients"):
+        stylize_target((moved, narrow_model.faces.numpy()), style, "narrow", narrow_model, encode="mage", mage=m)
     err = np.linalg.norm(out["verts"].numpy() - moved, axis=1).mean() / np.ptp(moved, 0).max()
     # surface alignment without correspondences: the residual is mostly tangential sliding
     assert err < 5e-3, err
