@@ -184,33 +184,28 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
     fit = fit if fit is not None else fit_coefficients((v_in, f_in), model, fit_config, encode, mage)
     pts, faces = template(tmpl, model)
     expr = fit.expression if expression is None else expression
-    with torch.no_grad():
-        v = stylize(style.net, fit.identity, expr, pts)[0]
     det = None
-    if detail:
+    if not detail:
+        with torch.no_grad():
+            v = stylize(style.net, fit.identity, expr, pts)[0]                # D_T(c'), the paper's output
+    else:
         if not len(faces):
             raise StyleError(f"template {tmpl}: a point template has no surface to carry detail onto; "
                              "use detail=False (--no-detail)")
-        from .transport import skin_mask, with_detail
+        from .transport import same_topology, skin_mask, with_detail
+        from .warp import style_field
 
         ds = style_ds(style)
         with torch.no_grad():
             base = stylize(ds, fit.identity, fit.expression, pts)[0]      # D_S(c), the fit's face
-        from .transport import same_topology
-
+            moved = 0 if expression is None else stylize(ds, fit.identity, expr, pts)[0] - base  # D_S(c') - D_S(c)
         v_model = fit.to_model_frame(v_in)
         surf, det = with_detail(base, base, faces, v_model, f_in, skin_mask(pts, model))
         if transfer == "auto":
             transfer = "warp" if same_topology(v_model, f_in, faces, len(pts)) else "vertex"
-        if transfer == "warp":
-            from .warp import style_field
-
-            xs = style.warp(str(tmpl), pts, faces, model)(surf)
-            with torch.no_grad():
-                moved = stylize(ds, fit.identity, expr, pts)[0] - base         # D_S(c') - D_S(c)
-                v = surf + moved + style_field(style.net, ds, fit.identity, expr, xs)[0]
-        else:
-            v = v + (surf - base)                                         # D_T(c') + S(c) - D_S(c)
+        xs = style.warp(str(tmpl), pts, faces, model)(surf) if transfer == "warp" else pts
+        with torch.no_grad():                                            # S(c) + D_S(c') - D_S(c) + s(x*)
+            v = surf + moved + style_field(style.net, ds, fit.identity, expr, xs)[0]
     if frame == "target":
         v = torch.from_numpy(fit.from_model_frame(v.numpy()))
     elif frame != "model":

@@ -36,11 +36,11 @@ JAW = 0.3
 
 def _jaw_field(ds, points: torch.Tensor, model) -> torch.Tensor:
     """D_S's jawOpen displacement at ``points`` (N, 3) for the mean identity: float32 (N, 3)."""
-    e = torch.zeros(2, model.n_expression)
-    e[0, model.expression_names.index("jawOpen")] = 1.0
+    from .finetune import jaw_latent
+
     with torch.no_grad():
-        z = ds.latent(torch.zeros(2, model.n_identity), e)
-        d = ds.deform_points(points, z)
+        z0 = ds.latent(torch.zeros(1, model.n_identity), torch.zeros(1, model.n_expression))
+        d = ds.deform_points(points, torch.cat([z0 + jaw_latent(ds, model)[None], z0]))
     return d[0] - d[1]
 
 
