@@ -131,7 +131,10 @@ class DeformationNet(nn.Module):
         if z.ndim != 2 or z.shape[1] != self.latent_dim:
             raise ValueError(f"z must have shape (B, {self.latent_dim}), got {tuple(z.shape)}")
         B = z.shape[0]
+        xs = None
         if points.ndim == 2:
+            if self.style_jaw and points.shape[-1:] == (3,):  # J(x) once for the shared points, not per latent
+                xs = self._inputs(points)[None].expand(B, -1, -1)
             points = points[None].expand(B, -1, -1)
         if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] != B:
             raise ValueError(f"points must have shape (N, 3) or ({B}, N, 3), got {tuple(points.shape)}")
@@ -145,7 +148,8 @@ class DeformationNet(nn.Module):
                 h = torch.sin(w * layer(h))
         else:
             mod = self.film(z).view(B, len(self.layers), 2, self.width)
-            h, xs = points, self._inputs(points)
+            h = points
+            xs = xs if xs is not None else self._inputs(points)
             for i, layer in enumerate(self.layers):
                 # sin(w (1 + gamma) (W h + b) + beta), with the per-latent scale folded into W and b:
                 # one batched matmul + one sin per layer (the elementwise passes dominate on CPU).

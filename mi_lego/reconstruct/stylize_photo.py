@@ -1,7 +1,10 @@
 """Stylize a reconstruction: ``mi-lego stylize RECON_DIR --style NAME --out OUT``.
 
-The reconstruction's identity / expression coefficients go through the style's D_T on the head
-template; the stylized mesh keeps the template's vertex order, so ICT's UV layout -- and with it the
+The reconstruction's face (the face model at its identity / expression coefficients, head topology)
+takes the style as ``mi-lego stylize`` gives it to a target of the template's topology: the style
+field ``D_T - D_S`` read where the face lands on the exemplar (:mod:`mi_lego.lego.warp`; the
+per-vertex read-out for a style without exemplar coefficients). The stylized mesh keeps the
+template's vertex order, so ICT's UV layout -- and with it the
 person's albedo (``albedo.png``) -- carries over unchanged. The stylized face is rendered through
 the eval rig's front camera (``scenes/eval.xml``, ``l0_front``) under a new light (the rig's key
 light and ambient, not the photo's), next to the unstylized reconstruction under the same light.
@@ -37,7 +40,8 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     from ..export.uv import ict_uvs
     from ..face import FaceModel
     from ..render.rig import read_rig
-    from ..lego.stylize import stylize, template
+    from ..lego.stylize import style_ds, template
+    from ..lego.warp import style_field
     from .photometric import TEX_SHAPE, linear_to_srgb, srgb_to_linear, vertex_normals
     from .scene import PhotoScene
 
@@ -52,10 +56,12 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     model = FaceModel("head")
     expr = torch.zeros(1, model.n_expression) if neutral else torch.tensor(
         [[rec["expression"][0].get(n, 0.0) for n in model.expression_names]], dtype=torch.float32)
-    pts, _ = template("head", model)
-    v_sty = stylize(style.net, ident, expr, pts)[0].numpy()
+    pts, faces = template("head", model)
     with torch.no_grad():
-        v_rec = model(ident, expr)[0].numpy()
+        v_rec_t = model(ident, expr)[0]
+        xs = style.warp("head", pts, faces, model)(v_rec_t) if "identity_ref" in style.meta else pts
+        v_sty = (v_rec_t + style_field(style.net, style_ds(style), ident, expr, xs)[0]).numpy()
+    v_rec = v_rec_t.numpy()
     out = Path(out)
     out_dir, mesh_name = (out.parent, out.name) if out.suffix.lower() == ".obj" else (out, "stylized.obj")
     out_dir.mkdir(parents=True, exist_ok=True)
