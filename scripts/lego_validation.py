@@ -12,6 +12,13 @@ offset read through the warp (what a perfect field would give).
 Writes results/lego_validation.md and .json.
 
     MI_LEGO_DATA=../shared/ict_facekit python scripts/lego_validation.py [--compare runs/old_styles]
+
+``runs/old_styles`` as in results/lego_validation.md (the styles shipped before the jaw input):
+
+    for s in big_eyes short_nose wide_jaw big_cranium caricature long_face pointed_chin toon; do
+      mkdir -p runs/old_styles/$s
+      git show 152ae8e:mi_lego/assets/styles/$s/D_T.pt > runs/old_styles/$s/D_T.pt
+    done
 """
 
 from __future__ import annotations
