@@ -68,13 +68,13 @@ def main() -> int:
     for style in STYLES:
         ex = ensure_style(style, model)
         o = (ex.mt - ex.ms).numpy()
+        gts = [ground_truth(style, t.numpy(), model) - t.numpy() for t in targets]   # once per face, not per source
         rows: dict[str, list[float]] = {}
         for name, folder in sources.items():
             st = load_style(style if folder is None else folder / style)
             ds = style_ds(st)
             warp = st.warp("head", pts, faces, model)
             for f, t in zip(val, targets):
-                d_gt = ground_truth(style, t.numpy(), model) - t.numpy()
                 xs = warp(t)
                 i, e = f["identity"][None], f["expression"][None]
                 with torch.no_grad():
@@ -86,8 +86,6 @@ def main() -> int:
                     # the offset read through the same warp (barycentric on the template)
                     _, fi, bc = closest_points(xs.numpy(), pts.numpy(), faces.numpy())
                     rows.setdefault("offset, warp", []).append(np.einsum("nk,nkd->nd", bc, o[faces.numpy()[fi]]))
-                rows.setdefault("_gt", []).append(d_gt)
-        gts = rows.pop("_gt")[:len(val)]
         res[style] = {k: float(np.mean([style_fraction(d, g, skin) for d, g in zip(v, gts)])) for k, v in rows.items()}
         print(style, {k: round(v, 3) for k, v in res[style].items()}, flush=True)
     keys = list(res[STYLES[0]])

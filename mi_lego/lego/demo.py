@@ -178,7 +178,7 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike | S
             sdir.mkdir(exist_ok=True)
             # the shipped pipeline (mi-lego stylize): the target's surface, the style read by the
             # landmark warp (per vertex for a style without exemplar coefficients, e.g. the D_S fallback)
-            transfer = "warp" if "identity_ref" in s.meta else "vertex"
+            transfer = "warp" if s.has_reference else "vertex"
             sv = stylize_target((np.asarray(v), None if f is None else np.asarray(f)), s, tk, model,
                                 transfer=transfer, fit=fits[name])["verts"][None]
             save_mesh(sdir / f"{name}.obj", sv[0], faces)

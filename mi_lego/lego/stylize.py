@@ -56,6 +56,11 @@ class Style:
     path: Path | None = None
     warps: dict = field(default_factory=dict, repr=False)   # LandmarkWarp per template, built on first use
 
+    @property
+    def has_reference(self) -> bool:
+        """Whether the meta records the exemplar's coefficients (needed by the warp read-out)."""
+        return "identity_ref" in self.meta and "expression_ref" in self.meta
+
     def reference(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The exemplar's coefficients ``(identity (1, n_id), expression (1, n_exp))`` from the meta."""
         try:

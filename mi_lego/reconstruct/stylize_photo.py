@@ -59,7 +59,7 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     pts, faces = template("head", model)
     with torch.no_grad():
         v_rec_t = model(ident, expr)[0]
-        xs = style.warp("head", pts, faces, model)(v_rec_t) if "identity_ref" in style.meta else pts
+        xs = style.warp("head", pts, faces, model)(v_rec_t) if style.has_reference else pts
         v_sty = (v_rec_t + style_field(style.net, style_ds(style), ident, expr, xs)[0]).numpy()
     v_rec = v_rec_t.numpy()
     out = Path(out)
