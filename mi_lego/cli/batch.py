@@ -34,7 +34,8 @@ def register(sub) -> None:
     q.add_argument("--frame", default="model", choices=("model", "target"),
                    help="output in the normalised frame (default) or each target's coordinates")
     q.add_argument("--neutral", action="store_true", help="drop the fitted expression")
-    q.add_argument("--encode", default="auto", choices=("auto", "mage", "fit"), help="target encoder")
+    q.add_argument("--encode", default="auto", choices=("auto", "mage", "fit", "mage+fit"),
+                   help="target encoder (auto: mage+fit when a MAGE ships, else fit)")
     q.add_argument("--mage", help="MAGE checkpoint for --encode mage")
     q.set_defaults(func=batch_stylize)
 

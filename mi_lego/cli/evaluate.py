@@ -30,6 +30,8 @@ def register(sub) -> None:
     e.add_argument("--forms", nargs="+", help="input forms (default: original loop1 simplified isotropic points)")
     e.add_argument("--n-identities", type=int, help="held-out identities (default: 10)")
     e.add_argument("--seed", type=int, help="held-out identities' seed (default: 7000)")
+    e.add_argument("--encode", choices=("mage", "fit", "mage+fit"), default=None,
+                   help="how every row encodes its targets (default: mage+fit, as mi-lego stylize does)")
     e.add_argument("--no-dlib", action="store_true", help="skip ID[dlib]")
     e.add_argument("--no-encoder-scores", action="store_true", help="skip SP / IP")
     e.add_argument("--clip", default="", help="also SP / IP with this CLIP spec (clip:MODEL:WEIGHTS, a local checkpoint)")
@@ -54,7 +56,7 @@ def evaluate(args) -> int:
     from ..eval.table1 import Table1Config, run_table1
 
     cfg = Table1Config.quick() if args.quick else Table1Config()
-    for name in ("styles", "methods", "forms", "n_identities", "seed"):
+    for name in ("styles", "methods", "forms", "n_identities", "seed", "encode"):
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
     cfg.dlib = cfg.dlib and not args.no_dlib

@@ -9,9 +9,10 @@ from . import CLIError
 
 
 def _add_encode(p) -> None:
-    p.add_argument("--encode", default="auto", choices=("auto", "mage", "fit"),
+    p.add_argument("--encode", default="auto", choices=("auto", "mage", "fit", "mage+fit"),
                    help="target encoder: mage (the shipped mesh-agnostic encoder), fit (optimisation), "
-                        "auto (mage when a trained one ships, else fit)")
+                        "mage+fit (the fit started from MAGE's answer), auto (mage+fit when a trained "
+                        "MAGE ships, else fit)")
     p.add_argument("--mage", help="MAGE checkpoint for --encode mage (default: mi_lego/assets/mage/mage.pt)")
 
 

@@ -62,6 +62,25 @@ def table1_markdown(res: dict, provenance: list[str]) -> str:
                 + [_f(summary[m].get(g, {}).get(key), nd) for g in g_names] for m in methods]
         lines += _table(["method", "styles"] + [GROUP_TITLES[g] for g in g_names], rows) + [""]
     styles = [s for s in cfg["styles"] if s in cells]
+    if res.get("encoding"):
+        lines += [f"## The encoding (`{cfg.get('encode', 'mage')}`): encoded face `face(c)` against the true target, "
+                  "per-vertex, mean % diag", "",
+                  "How far every row's correspondence is off before any style is applied (on remeshed "
+                  "inputs mostly sliding along the surface).", ""]
+        forms = list(res["encoding"])
+        lines += _table(["region"] + forms, [[r] + [_f(res["encoding"][f][k]) for f in forms]
+                                             for r, k in (("face", "face_mean"), ("head", "head_mean"))]) + [""]
+    if methods and methods[0] == "lego":
+        lines += ["## LeGO against each other row: styles where LeGO's style fraction is higher", ""]
+        rows = []
+        for m in methods[1:]:
+            row = [METHOD_TITLES.get(m, m)]
+            for g in g_names:
+                have = [s for s in styles if g in cells[s].get(m, {}) and g in cells[s].get("lego", {})]
+                won = sum(cells[s]["lego"][g]["style_fraction"] > cells[s][m][g]["style_fraction"] for s in have)
+                row.append(f"{won} / {len(have)}" if have else "-")
+            rows.append(row)
+        lines += _table(["against"] + [GROUP_TITLES[g] for g in g_names], rows) + [""]
     lines += ["## Style fraction per style (all forms)", ""]
     rows = [[METHOD_TITLES.get(m, m)] + [_f(cells[s].get(m, {}).get("all", {}).get("style_fraction")) for s in styles]
             for m in methods]

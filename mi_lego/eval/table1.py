@@ -6,8 +6,10 @@ Rows (:data:`METHODS`), each turning a target (any input form) into a stylized f
 ``head`` topology, and the same pipeline's unstylized face, both in the target's frame:
 
 - ``lego``: the shipped method, as ``mi-lego stylize`` runs it: the shipped D_T (geometric terms
-  only, the default ``configs/finetune.toml``), ``c`` MAGE's encoding of the target, the
-  target's own surface carried over (:func:`mi_lego.lego.transport.with_detail`), and the style
+  only, the default ``configs/finetune.toml``), ``c`` the target's encoding
+  (``Table1Config.encode``: ``mage+fit`` as ``mi-lego stylize`` does by default, or ``mage`` /
+  ``fit``), the encoded face carried onto the target's own surface
+  (:func:`mi_lego.lego.transport.with_detail`), and the style
   read where that surface lands on the exemplar (:class:`mi_lego.lego.warp.LandmarkWarp`):
   ``S(c) + s(x*)`` against ``S(c)``, ``s = D_T - D_S``;
 - ``lego_vertex``: the same, the style read at each vertex's own template point:
@@ -23,12 +25,12 @@ Rows (:data:`METHODS`), each turning a target (any input form) into a stylized f
 - ``lego_paper-224``: ``lego_paper`` with the rig rendered at the paper's 224 px instead of 64;
 - ``dt``: Deformation Transfer of ``M_S -> M_T`` onto the target mesh itself
   (:mod:`mi_lego.eval.deformation_transfer`; correspondence: the topology's own for the
-  original form, else MAGE's encoded face; meshes only), against the input;
+  original form, else the encoded face; meshes only), against the input;
 - ``offset_encoded``: ``face(c) + (M_T - M_S)``, the naive baseline for any topology;
 - ``offset_true``: ``T + (M_T - M_S)`` (original topology only: the same-topology oracle);
 - ``span``: ``face(c + dc)`` with ``dc`` the identity coefficients of M_T minus those of M_S.
 
-Tasks (keys): ``target.<face>`` (the target's five forms), ``encode.<face>.<form>`` (MAGE),
+Tasks (keys): ``target.<face>`` (the target's five forms), ``encode.<face>.<form>``,
 ``gt.<style>.<face>``, ``finetune.<style>.<variant>`` (cached D_T), ``method.<style>.<method>``
 (outputs + GT judges for every face and form), ``expr.<style>.<method>`` (expression
 preservation), ``identity.<style>`` (ID[dlib] and SP / IP on the original neutral faces).
@@ -68,6 +70,10 @@ ABLATION = {"none": {}, "no-style": {"style_loss": "none"}, "direct-style": {"st
             "paper-224": {"res": 224}}  # the paper's render size (issue 18: does it help?)
 
 
+#: Target encodings a table can use (:func:`mi_lego.lego.fit.fit_coefficients`); ``mage+fit`` is
+#: what ``mi-lego stylize`` does by default.
+ENCODINGS = ("mage", "fit", "mage+fit")
+
 #: Bumped when :func:`_judge` gains a judge, so cached method rows are recomputed (2: surface error).
 JUDGES_VERSION = 2
 
@@ -95,6 +101,7 @@ class Table1Config:
     lego_dir: str = ""                  # the full method's D_T per style from LEGO_DIR/<style> (default: shipped)
     expression_identities: int = 5      # identities of the expression judge (53 blend shapes each)
     cached_only: bool = False           # leave out (style, LeGO variant) cells whose D_T is not cached
+    encode: str = "mage+fit"            # how every row encodes its targets (mi_lego.lego.fit.fit_coefficients)
 
     @classmethod
     def quick(cls) -> "Table1Config":
@@ -108,6 +115,8 @@ class Table1Config:
             bad = [x for x in got if x not in known]
             if bad:
                 raise Table1Error(f"unknown {kind} {bad[0]!r}; choose from {', '.join(known)}")
+        if self.encode not in ENCODINGS:
+            raise Table1Error(f"unknown encoding {self.encode!r}; choose from {', '.join(ENCODINGS)}")
         if self.n_identities < 1 or self.expression_identities < 1:
             raise Table1Error("n_identities and expression_identities must be >= 1")
 
@@ -208,7 +217,8 @@ def task_target(cfg: dict, out: Path, deps: dict) -> None:
 
 @_one_thread
 def task_encode(cfg: dict, out: Path, deps: dict) -> None:
-    """``encoded/<face>.<form>.npz``: MAGE's identity, expression and the target->model similarity."""
+    """``encoded/<face>.<form>.npz``: the encoding's (``cfg["encode"]``, default ``mage``) identity,
+    expression and target->model similarity."""
     from ..lego.fit import fit_coefficients
 
     t = _load(deps[f"target.{cfg['face']}"][0])
@@ -302,13 +312,15 @@ def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
         with torch.no_grad():
             a = stylize(_net(cfg["run"]), enc.identity, enc.expression, pts)[0]
             b = stylize(_ds(), enc.identity, enc.expression, pts)[0]
-        if method in ("lego", "lego_vertex", "lego_readback"):  # the shipped pipeline
+        if method in ("lego", "lego_vertex", "lego_readback"):  # the shipped pipeline (stylize_target)
             from ..lego.transport import with_detail
 
             f = t[f"{form}_f"]
-            out, _ = with_detail(a, b, model.faces, enc.to_model(t[f"{form}_v"]), f if len(f) else None,
-                                 _skin())
-            surf = out - (a - b)                                       # S(c)
+            with torch.no_grad():
+                fc = model(enc.identity, enc.expression)[0]            # the encoded face (encoded_face)
+            surf, _ = with_detail(fc, fc, model.faces, enc.to_model(t[f"{form}_v"]), f if len(f) else None,
+                                  _skin())                             # S(c)
+            out = surf + (a - b)
             if method != "lego_vertex":                                # S(c) + s(x*) against S(c)
                 from ..lego.warp import style_field
 
@@ -535,18 +547,24 @@ def build_tasks(cfg: Table1Config, out: Path):
     ft_dir = Path(cfg.finetune_dir) if cfg.finetune_dir else out / "finetunes"
     fn = "mi_lego.eval.table1:"
     tasks = []
+    # tasks that read the encodings name a non-MAGE one in their config, so their fingerprints
+    # change with it (a MAGE table's cached tasks keep the fingerprints they were recorded with)
+    from ..lego.fit import FIT_VERSION
+
+    enc = {} if cfg.encode == "mage" else {"encode": cfg.encode, "fit_version": FIT_VERSION}
     for face in faces:
         tasks.append(Task(f"target.{face}", fn + "task_target", {**base, "face": face, "forms": cfg.forms},
                           (f"targets/{face}.npz",)))
         for form in cfg.forms:
-            tasks.append(Task(f"encode.{face}.{form}", fn + "task_encode", {"face": face, "form": form},
+            tasks.append(Task(f"encode.{face}.{form}", fn + "task_encode", {"face": face, "form": form, **enc},
                               (f"encoded/{face}.{form}.npz",), (f"target.{face}",)))
     for style in cfg.styles:
         for face in faces:
             tasks.append(Task(f"gt.{style}.{face}", fn + "task_gt", {"style": style, "face": face},
                               (f"gt/{style}.{face}.npz",), (f"target.{face}",)))
         for method in cfg.methods:
-            mcfg = {"style": style, "method": method, "faces": faces, "forms": cfg.forms, "judges": JUDGES_VERSION}
+            mcfg = {"style": style, "method": method, "faces": faces, "forms": cfg.forms, "judges": JUDGES_VERSION,
+                    **enc}
             deps = [f"target.{f}" for f in faces] + [f"gt.{style}.{f}" for f in faces]
             deps += [f"encode.{f}.{form}" for f in faces for form in cfg.forms]
             if method.startswith("lego"):
@@ -560,6 +578,8 @@ def build_tasks(cfg: Table1Config, out: Path):
                     from ..lego import transport
 
                     mcfg["detail"] = {"near": transport.NEAR, "far": transport.FAR, "k": transport.PLANE_K}
+                if method in ("lego", "lego_vertex", "lego_readback"):
+                    mcfg["surface_base"] = "face"  # S(c) from the encoded face (was D_S(c)); reruns old rows
                 if run.parent == ft_dir and f"finetune.{style}.{variant}" not in {t.key for t in tasks}:
                     # not shipped: fine-tuned once, cached in ft_dir (one task for rows sharing a D_T)
                     tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",
@@ -584,7 +604,7 @@ def build_tasks(cfg: Table1Config, out: Path):
             tasks.append(Task(f"identity.{style}", fn + "task_identity",
                               {"style": style, "faces": faces, "methods": have, "dlib": cfg.dlib,
                                "encoder_scores": cfg.encoder_scores, "encoder": cfg.encoder, "clip": cfg.clip,
-                               "res": cfg.res},
+                               "res": cfg.res, **enc},
                               (f"identity/{style}.json",), tuple(deps)))
     return tasks
 
@@ -639,12 +659,42 @@ def assemble(cfg: Table1Config, out: Path) -> dict:
         if p.is_file():
             identity[style] = json.loads(p.read_text())
     summary, corr = _summaries(cfg, groups, cells, identity)
+    encoding = _encoding_errors(cfg, out)
     errors = sorted({f"{r['face']}.{r['form']}: {r['error']}" for s in cfg.styles for m in cfg.methods
                      if (out / f"rows/{s}.{m}.json").is_file()
                      for r in json.loads((out / f"rows/{s}.{m}.json").read_text())["rows"] if "error" in r})
     return {"config": asdict(cfg), "groups": groups, "cells": cells, "per_form": per_form, "sign": sign,
-            "target_errors": errors,
+            "target_errors": errors, "encoding": encoding,
             "expression": expression, "identity": identity, "summary": summary, "rank_correlation": corr}
+
+
+def _encoding_errors(cfg: Table1Config, out: Path) -> dict:
+    """``{form: {"face_mean", "head_mean"}}``: per-vertex distance of the encoded face ``face(c)``
+    (target frame) to the true target, mean over the faces, % of the diagonal: how far the
+    encoding's correspondence is off before any method runs (tangential sliding included)."""
+    from .judges import diagonal
+
+    faces = [f["name"] for f in _faces({"n_identities": cfg.n_identities, "seed": cfg.seed,
+                                        "expressive": cfg.expressive})]
+    res = {}
+    for form in cfg.forms:
+        face_m, head_m = [], []
+        for name in faces:
+            pe, pt = out / f"encoded/{name}.{form}.npz", out / f"targets/{name}.npz"
+            if not (pe.is_file() and pt.is_file()):
+                continue
+            e = _load(pe)
+            if "error" in e:
+                continue
+            enc, truth = _Encoded(e), _load(pt)["verts"]
+            with torch.no_grad():
+                d = np.linalg.norm(enc.to_target(_model()(enc.identity, enc.expression)[0]) - truth, axis=1)
+            d = 100 * d / diagonal(truth)
+            face_m.append(float(d[_masks()["face"]].mean()))
+            head_m.append(float(d.mean()))
+        if face_m:
+            res[form] = {"face_mean": float(np.mean(face_m)), "head_mean": float(np.mean(head_m)), "n": len(face_m)}
+    return res
 
 
 def _summaries(cfg: Table1Config, groups: dict, cells: dict, identity: dict) -> tuple[dict, dict]:
@@ -710,8 +760,14 @@ def carry_rows(res: dict, cfg: Table1Config, previous: str | Path) -> list[str]:
                 res["identity"][style][m] = prev["identity"][style][m]
             carried.append(f"{style}/{m}")
     res["summary"], res["rank_correlation"] = _summaries(cfg, res["groups"], res["cells"], res.get("identity", {}))
-    res["carried"] = {"from": str(previous), "finished": prev.get("provenance", {}).get("finished"),
-                      "command": prev.get("provenance", {}).get("command"), "cells": carried}
+    # where each cell was computed: a cell the previous table carried itself keeps that table's
+    # origin (tables before the encode setting were encoded by MAGE)
+    own = {"finished": prev.get("provenance", {}).get("finished"), "encode": pc.get("encode", "mage")}
+    pcar = prev.get("carried") or {}
+    legacy = {"finished": pcar.get("finished"), "encode": pcar.get("encode", "mage")}  # before "origin"
+    origin = {c: (pcar.get("origin", {}).get(c, legacy) if c in pcar.get("cells", []) else own) for c in carried}
+    res["carried"] = {"from": str(previous), "command": prev.get("provenance", {}).get("command"), "cells": carried,
+                      "origin": origin}
     res["left_out"] = [c for c in res.get("left_out", []) if c not in carried]
     return carried
 
@@ -783,13 +839,18 @@ def run_table1(cfg: Table1Config, out: str | Path, results: str | Path | None = 
     prov = [f"Generated by `{command or 'mi_lego.eval.table1.run_table1'}` ({man.finished}); held-out identities: "
             f"seed {cfg.seed}, {cfg.n_identities} identities x ({'neutral + one expression' if cfg.expressive else 'neutral'})"
             f" x forms {', '.join(cfg.forms)}; config in `table1.json` (`config`), versions and machine in "
-            f"`provenance`.",
+            f"`provenance`; targets encoded by `{cfg.encode}` (`mi_lego.lego.fit.fit_coefficients`).",
             f"Wall time {res['provenance']['wall_s'] / 60:.1f} min on {man.scheduler}; task time this run "
             f"{res['provenance']['task_seconds'] / 60:.1f} min (cached tasks not counted)."]
-    if carried:
-        prov.append(f"Carried unchanged from `{carry}` (the run finished {res['carried']['finished']}, same held-out "
-                    f"faces, forms and judges; their D_T are not cached here and did not change): "
-                    f"{', '.join(carried)}.")
+    groups: dict = {}
+    for c in carried:
+        o = res["carried"]["origin"][c]
+        groups.setdefault((o["finished"], o["encode"]), []).append(c)
+    for (finished, encode), cells in groups.items():
+        prov.append(f"Carried unchanged from `{carry}` (computed in the run that finished {finished}: same held-out "
+                    f"faces, forms and judges; their D_T are not cached here and did not change"
+                    + (f"; **their targets were encoded by `{encode}`, this run's by `{cfg.encode}`**"
+                       if encode != cfg.encode else "") + f"): {', '.join(cells)}.")
     if res["left_out"]:
         prov.append(f"Left out (fine-tune not cached when this ran): {', '.join(res['left_out'])}.")
     if res["target_errors"]:

@@ -2,7 +2,9 @@
 
 :func:`fit_coefficients` is how the LeGO workflow encodes a target: by MAGE (one forward
 pass of the mesh-agnostic encoder, :mod:`mi_lego.mage`, then a rigid refinement onto the
-predicted face) or by the optimisation fit :func:`fit_target`. For the fit, a target (mesh
+predicted face), by the optimisation fit :func:`fit_target`, or (the default while a MAGE
+ships) by the fit started from MAGE's coefficients and alignment, ``mage+fit``: MAGE finds the
+basin, the fit removes the 0.4-0.7 % of MAGE's error that is mostly sliding along the surface. For the fit, a target (mesh
 of any topology, or a point cloud) is
 
 1. brought into the normalised frame (as is when its extent already matches the model's,
@@ -30,6 +32,10 @@ import torch
 
 from ..mesh import MeshError, knn, load_mesh, normalize_to_frame, pca_normals, surface_samples
 from ..mesh.registration import Similarity, SurfaceTarget, closest_points, rotation, similarity_icp
+
+#: Bumped when the fit's numbers change for the same input (2: one BLAS thread), so cached
+#: encodings (Table 1's tasks) are recomputed.
+FIT_VERSION = 2
 
 #: Neighbours of a point-cloud target's PCA normals.
 PCA_NEIGHBORS = 12
@@ -109,7 +115,8 @@ def initial_frame(verts: np.ndarray, model_verts: np.ndarray) -> tuple[np.ndarra
 
 
 def fit_target(verts: np.ndarray, faces: np.ndarray | None, model, config: FitConfig | None = None,
-               init_identity: torch.Tensor | None = None) -> FitResult:
+               init_identity: torch.Tensor | None = None, init_expression: torch.Tensor | None = None,
+               init_transform: tuple[np.ndarray, np.ndarray, float] | None = None) -> FitResult:
     """Fit face-model coefficients to a target surface or point cloud.
 
     Args:
@@ -117,8 +124,22 @@ def fit_target(verts: np.ndarray, faces: np.ndarray | None, model, config: FitCo
         faces: int (F, 3), or None for a point cloud.
         model: a ``FaceModel`` (its region's surface is fitted).
         config: :class:`FitConfig`.
+        init_identity / init_expression: float (1, n_id) / (1, n_exp) starting coefficients
+            (e.g. MAGE's, :func:`fit_coefficients` ``method="mage+fit"``); default zeros.
+        init_transform: ``(R, t, s)`` input -> model frame to start from (a :class:`FitResult`
+            ``transform``); its scale is kept. Default: :func:`initial_frame` + similarity ICP.
     Returns :class:`FitResult` (coefficients, similarity transform, RMS distance).
     """
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: the correspondences of each round depend on the last digits of the
+    # solves, which a multi-threaded BLAS changes with the thread count (1e-4 in the coefficients
+    # between 1 and 2 threads), so the same target would encode differently on another machine
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_target(verts, faces, model, config, init_identity, init_expression, init_transform)
+
+
+def _fit_target(verts, faces, model, config, init_identity, init_expression, init_transform) -> FitResult:
     import scipy.sparse as sp
     from scipy.spatial import cKDTree
 
@@ -134,19 +155,27 @@ def fit_target(verts: np.ndarray, faces: np.ndarray | None, model, config: FitCo
     basis = np.concatenate([Bid, Bex[:n_ex]], 0)  # (K, V, 3)
     Bt = np.ascontiguousarray(np.transpose(basis, (1, 2, 0)))  # (V, 3, K)
 
-    center, scale = initial_frame(verts, neutral)
-    fit_scale = (scale != 1.0 or center.any()) if cfg.fit_scale is None else cfg.fit_scale
+    if init_transform is None:
+        center, scale = initial_frame(verts, neutral)
+        fit_scale = (scale != 1.0 or center.any()) if cfg.fit_scale is None else cfg.fit_scale
+    else:  # the given similarity already brings the input to the model; keep its scale (as the
+        # initial frame's, so the scale-free ICP below keeps it)
+        center, scale, fit_scale = np.zeros(3), 1.0 / float(init_transform[2]), False
     P0, N0 = target_points(verts, faces, cfg.n_points, cfg.seed)
     P0 = (P0 - center) / scale
     coef = np.zeros(n_id + n_ex)
     if init_identity is not None:
         coef[:n_id] = init_identity.reshape(-1).double().numpy()
+    if init_expression is not None and n_ex:
+        coef[n_id:] = np.clip(init_expression.reshape(-1).double().numpy()[:n_ex], 0.0, 1.0)
 
     def posed(c):
         return neutral + np.tensordot(c, basis, 1)
 
     # Rigid (similarity) ICP of the target onto the current model surface.
     R, t, s = np.eye(3), np.zeros(3), 1.0
+    if init_transform is not None:
+        R, t = np.asarray(init_transform[0], np.float64), np.asarray(init_transform[1], np.float64)
 
     frozen_scale = False  # scale is fixed after the first alignment: identity modes hold size
 
@@ -283,15 +312,20 @@ def _bounded_lstsq(A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return lsq_linear(L.T, y, bounds=(lo, hi), method="bvls").x
 
 
-#: Target encoders: ``mage`` (the shipped mesh-agnostic encoder), ``fit`` (optimisation).
-ENCODE_METHODS = ("auto", "mage", "fit")
+#: Target encoders: ``mage`` (the shipped mesh-agnostic encoder), ``fit`` (optimisation),
+#: ``mage+fit`` (MAGE's coefficients and alignment refined by the optimisation fit).
+ENCODE_METHODS = ("auto", "mage", "fit", "mage+fit")
 
 
 def default_encode_method() -> str:
-    """``mage`` when a trained MAGE ships (``mi_lego/assets/mage/mage.pt``), else ``fit``."""
+    """``mage+fit`` when a trained MAGE ships (``mi_lego/assets/mage/mage.pt``), else ``fit``.
+
+    MAGE alone leaves its vertices slid along the surface by 0.4-0.7 % of the diagonal; the fit
+    started from it brings that to 0.03-0.22 % on held-out faces of the face model for 2-3 s more
+    (``docs/lego.md`` section 4, ``results/encode_study.md``)."""
     from ..mage.model import DEFAULT_CHECKPOINT
 
-    return "mage" if DEFAULT_CHECKPOINT.is_file() else "fit"
+    return "mage+fit" if DEFAULT_CHECKPOINT.is_file() else "fit"
 
 
 #: Fewest vertices of a target mesh (the encoders' operators need 4).
@@ -319,17 +353,25 @@ def fit_coefficients(target, model, config=None, method: str = "fit", mage=None)
 
     ``method``: ``fit`` (:func:`fit_target`), ``mage`` (a coefficients MAGE,
     ``mage`` = model, checkpoint path or None for the shipped one; ``rms`` is then the RMS
-    distance of aligned target samples to the predicted face's surface, as for ``fit``) or ``auto``
-    (:func:`default_encode_method`)."""
+    distance of aligned target samples to the predicted face's surface, as for ``fit``),
+    ``mage+fit`` (:func:`fit_target` started from MAGE's coefficients and alignment; the
+    result's ``method`` says so) or ``auto`` (:func:`default_encode_method`)."""
     v, f = _target_arrays(target)
     method = default_encode_method() if method == "auto" else method
     if method == "fit":
         return fit_target(v, f, model, config)
-    if method != "mage":
+    if method not in ("mage", "mage+fit"):
         from .stylize import StyleError
 
         raise StyleError(f"encode method {method!r}: choose one of {ENCODE_METHODS}")
-    return _mage_coefficients(v, f, model, mage)
+    r = _mage_coefficients(v, f, model, mage)
+    if method == "mage":
+        return r
+    out = fit_target(v, f, model, config, init_identity=r.identity, init_expression=r.expression,
+                     init_transform=r.transform)
+    out.method = "mage+fit"
+    out.history = r.history + out.history
+    return out
 
 
 def _mage_coefficients(v: np.ndarray, f: np.ndarray | None, model, mage=None):

@@ -164,12 +164,14 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
         expression: (1, n_exp) to override the fitted expression (None: keep it).
         frame: ``model`` (normalised frame) or ``target`` (mapped back to the target's input
             coordinates with the inverse fit transform).
-        encode: ``auto`` | ``mage`` | ``fit`` (see :func:`fit_coefficients`); ``mage``: a MAGE
+        encode: ``auto`` | ``mage`` | ``fit`` | ``mage+fit`` (see :func:`fit_coefficients`; ``auto``:
+            ``mage+fit`` when a MAGE ships); ``mage``: a MAGE
             model or checkpoint path (None: the shipped one).
         detail: True (default): keep the target's own surface under the style,
             ``D_T(c') + S(c) - D_S(c)`` (:mod:`mi_lego.lego.transport`; ``c'`` the output's
-            coefficients: ``c`` with ``expression`` when given); False: ``D_T(c')`` only, the paper's
-            output, which loses what the coefficients cannot express.
+            coefficients: ``c`` with ``expression`` when given; ``S(c)`` the encoded face
+            (:func:`encoded_face`) carried onto the target's surface); False: ``D_T(c')`` only, the
+            paper's output, which loses what the coefficients cannot express.
         transfer: with ``detail``: ``warp`` (default) reads the style ``s = D_T - D_S`` where the
             target's surface lands on the exemplar once aligned by the 68 landmarks
             (:class:`mi_lego.lego.warp.LandmarkWarp`): ``S(c) + D_S(c') - D_S(c) + s(x*)``;
@@ -202,10 +204,11 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
 
         ds = style_ds(style)
         with torch.no_grad():
-            base = stylize(ds, fit.identity, fit.expression, pts)[0]      # D_S(c), the fit's face
+            base = stylize(ds, fit.identity, fit.expression, pts)[0]      # D_S(c)
             moved = 0 if expression is None else stylize(ds, fit.identity, expr, pts)[0] - base  # D_S(c') - D_S(c)
+        face_c = encoded_face(model, fit, pts, ds)
         v_model = fit.to_model_frame(v_in)
-        surf, det = with_detail(base, base, faces, v_model, f_in, skin_mask(pts, model))
+        surf, det = with_detail(face_c, face_c, faces, v_model, f_in, skin_mask(pts, model))
         if transfer == "auto":
             transfer = "warp" if same_topology(v_model, f_in, faces, len(pts)) else "vertex"
         xs = style.warp(str(tmpl), pts, faces, model)(surf) if transfer == "warp" else pts
@@ -216,6 +219,19 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
     elif frame != "model":
         raise StyleError(f"frame must be 'model' or 'target', got {frame!r}")
     return {"verts": v, "faces": faces, "fit": fit, "detail": det, "transfer": transfer if detail else None}
+
+
+def encoded_face(model, fit: FitResult, pts: torch.Tensor, ds: torch.nn.Module) -> torch.Tensor:
+    """The face the coefficients describe, on the template points ``pts`` float32 (N, 3): the
+    face model itself, ``face(c)``, when ``pts`` are its own vertices (the ``head`` template), else
+    D_S(c) (any other template; D_S's own error, 0.12 % of the diagonal, included).
+
+    This is the face the target's surface is carried onto (:func:`mi_lego.lego.transport.with_detail`):
+    with the ``mage+fit`` encoding the face model's face lies 0.05-0.10 % from the true vertices
+    of a remeshed validation face, D_S(c) 0.13-0.16 % (``results/encode_study.md``)."""
+    own = pts.shape == model.neutral.shape and torch.equal(pts, model.neutral)
+    with torch.no_grad():
+        return model(fit.identity, fit.expression)[0] if own else stylize(ds, fit.identity, fit.expression, pts)[0]
 
 
 def style_ds(style: Style) -> torch.nn.Module:

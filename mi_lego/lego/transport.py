@@ -2,18 +2,21 @@
 
 MAGE (or the fit) encodes a target into face-model coefficients ``c``, and ``D_T(c)`` is the
 stylized face in the template's topology. What the coefficients cannot express (0.6-0.8 % of
-the diagonal on the Table 1 benchmark) is lost: the output is the style applied to the target's
-*projection* onto the model, not to the target. :func:`carry_detail` puts it back:
+the diagonal on the Table 1 benchmark with MAGE alone, 0.03-0.22 % with ``mage+fit``) is lost:
+the output is the style applied to the target's *projection* onto the model, not to the target.
+:func:`carry_detail` puts it back:
 
-    out = S(c) + (D_T(c) - D_S(c)),    S(c) = D_S(c) moved onto the target's surface,
+    out = S(c) + (D_T(c) - D_S(c)),    S(c) = the encoded face moved onto the target's surface,
 
-where ``S(c)`` shoots each template vertex along its normal onto the target (Mitsuba's ray
-tracer for meshes, falling back to the closest point where the ray grazes a seam; a local
-quadratic fit for point clouds). The style displacement
-``D_T(c) - D_S(c)`` is unchanged (so Table 1's style fraction is too); the identity is the
-target's own surface wherever the target has one near the fitted face, fading back to ``D_S(c)``
-where it has none (a cropped scan, holes). Vertices behind the skin (eyeballs, teeth, mouth
-socket) follow the skin vertex nearest to them, so they keep their place under the lids and lips.
+the encoded face being the face model's ``face(c)`` on its own topology, else ``D_S(c)``
+(:func:`mi_lego.lego.stylize.encoded_face`). ``S(c)`` shoots each template vertex along its
+normal onto the target (Mitsuba's ray tracer for meshes, falling back to the closest point where
+the ray grazes a seam; a local quadratic fit for point clouds at least as dense as the template;
+a sparser cloud carries nothing). The style displacement ``D_T(c) - D_S(c)`` is unchanged (so
+Table 1's style fraction is too); the identity is the target's own surface wherever the target
+has one near the encoded face, fading back to it where it has none (a cropped scan, holes).
+Vertices behind the skin (eyeballs, teeth, mouth socket) follow the skin vertex nearest to them,
+so they keep their place under the lids and lips.
 
 Units: everything in the face model's normalised frame (the fit's ``to_model_frame``), whose
 head diagonal is about 2.0; distances given as fractions of the template's diagonal.
@@ -134,7 +137,8 @@ def carry_detail(stylized: torch.Tensor, base: torch.Tensor, faces: torch.Tensor
     """``S(c) + (stylized - base)``: the stylized face with the target's own surface.
 
     Args:
-        stylized: float32 (N, 3) ``D_T(c)`` on the template; base: float32 (N, 3) ``D_S(c)``.
+        stylized: float32 (N, 3) the stylized face on the template; base: float32 (N, 3) the
+            unstylized face it differs from by the style (the encoded face, or ``D_S(c)``).
         faces: int (F, 3) the template's triangles (for the normals of ``base``).
         target_verts: float (M, 3) the target in the same (normalised model) frame;
             target_faces: int (F', 3), or None for a point cloud.
@@ -202,11 +206,19 @@ def with_detail(stylized: torch.Tensor, base: torch.Tensor, faces, target_verts:
                 target_faces: np.ndarray | None, skin: np.ndarray, near: float = NEAR,
                 far: float = FAR) -> tuple[torch.Tensor, Detail]:
     """:func:`carry_detail`, or for a target of the template's own topology (:func:`same_topology`)
-    exactly ``target + (stylized - base)``. Arguments as for :func:`carry_detail`; the target is
+    exactly ``target + (stylized - base)``, or for a point cloud with fewer points than the
+    template has vertices ``stylized`` itself (no detail: weight 0). Arguments as for :func:`carry_detail`; the target is
     in the normalised model frame and has ``len(stylized)`` vertices in the second case."""
     if same_topology(target_verts, target_faces, faces, len(base)):
         tv = torch.as_tensor(np.asarray(target_verts, np.float32))
         n = len(tv)
         return (tv + (stylized - base).detach().float(),
                 Detail(np.ones(n, np.float32), np.zeros(n, np.float32), np.asarray(skin, bool)))
+    if target_faces is None and len(target_verts) < len(base):
+        # a cloud sparser than the template resolves nothing finer than the fitted face: on
+        # validation faces (seed 5000, 5k points, mage+fit) its local fits put the face 0.36 % from
+        # the truth against the fitted face's own 0.26 % (docs/lego.md section 7)
+        n = len(base)
+        return (stylized.detach().float().clone(),
+                Detail(np.zeros(n, np.float32), np.full(n, np.inf, np.float32), np.asarray(skin, bool)))
     return carry_detail(stylized, base, faces, target_verts, target_faces, skin, near, far)

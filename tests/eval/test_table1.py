@@ -48,15 +48,18 @@ def test_judges_rank_the_methods_sensibly(sync_table):
     assert abs(vert["all"]["style_fraction"] - plain["all"]["style_fraction"]) < 1e-4
     assert abs(lego["all"]["style_fraction"] - vert["all"]["style_fraction"]) > 1e-4
     assert lego["all"]["style_fraction"] > 0.5
-    # read back at the true positions (as DT is): the same on the original topology, and on the
-    # remeshed input the per-vertex error loses the encoding's tangential sliding
+    # read back at the true positions (as DT is): the same on the original topology; on the
+    # remeshed input the mage+fit encoding leaves little sliding to remove (MAGE alone: 0.4-0.7 %)
     back = s["lego_readback"]
     assert back["original"] == lego["original"]
-    assert back["simplified"]["face_mean"] < 0.7 * lego["simplified"]["face_mean"]
-    for row in (lego, vert):
-        assert row["original"]["face_mean"] < 0.3 * plain["original"]["face_mean"]
+    enc = sync_table["encoding"]
+    assert enc["simplified"]["face_mean"] < 0.15 and enc["original"]["face_mean"] < 0.1, enc
+    assert lego["simplified"]["face_mean"] < 0.25
+    assert back["simplified"]["face_mean"] <= lego["simplified"]["face_mean"]  # no correspondence error left
+    for row in (lego, vert):  # D_T(c) alone keeps D_S's own error (about 0.12 %), the carry does not
+        assert row["original"]["face_mean"] < 0.5 * plain["original"]["face_mean"]
         for g in ("original", "simplified"):
-            assert row[g]["surface_mean"] < 0.5 * plain[g]["surface_mean"], g
+            assert row[g]["surface_mean"] < 0.75 * plain[g]["surface_mean"], g
 
 
 def test_carry_fills_left_out_rows_from_the_same_benchmark_only(sync_table, tmp_path):
@@ -73,7 +76,24 @@ def test_carry_fills_left_out_rows_from_the_same_benchmark_only(sync_table, tmp_
     assert T.carry_rows(res, cfg, prev) == ["big_eyes/dt"]
     assert res["cells"]["big_eyes"]["dt"] == sync_table["cells"]["big_eyes"]["dt"]
     assert res["summary"]["dt"] == sync_table["summary"]["dt"] and res["left_out"] == []
-    assert res["carried"]["finished"] == "then"
+    assert res["carried"]["origin"]["big_eyes/dt"] == {"finished": "then", "encode": "mage+fit"}
+    # carried again from a table that carried it: the cell keeps where it was computed
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps({**res, "provenance": {"finished": "later"}}))
+    res2 = copy.deepcopy(sync_table)
+    for part in ("cells", "per_form", "sign"):
+        del res2[part]["big_eyes"]["dt"]
+    T.carry_rows(res2, cfg, twice)
+    assert res2["carried"]["origin"]["big_eyes/dt"]["finished"] == "then"
+    # a table from before the encode setting was encoded by MAGE: carried, and said so
+    old = json.loads(prev.read_text())
+    del old["config"]["encode"]
+    prev.write_text(json.dumps(old))
+    res3 = copy.deepcopy(sync_table)
+    for part in ("cells", "per_form", "sign"):
+        del res3[part]["big_eyes"]["dt"]
+    T.carry_rows(res3, cfg, prev)
+    assert res3["carried"]["origin"]["big_eyes/dt"]["encode"] == "mage"
     other = tiny()
     other.seed = 1
     with pytest.raises(T.Table1Error, match="seed"):
@@ -151,3 +171,10 @@ def test_bad_requests_are_one_line(tmp_path, capsys, args, message):
     rc = main(["evaluate", "--out", str(tmp_path / "o")] + args)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_an_unknown_encoding_is_refused():
+    cfg = tiny()
+    cfg.encode = "magic"
+    with pytest.raises(T.Table1Error, match="unknown encoding 'magic'"):
+        cfg.validate()

@@ -82,6 +82,22 @@ def test_templates(face, tmp_path):
         template("nonsense", face)
 
 
+def test_encoded_face_is_the_face_model_on_its_own_topology(face, make_ds):
+    """The surface carry starts from face(c) on the head template (no D_S error), from D_S(c) elsewhere."""
+    from mi_lego.lego.fit import FitResult
+    from mi_lego.lego.stylize import encoded_face, stylize
+
+    ident = face.sample_identity(1, 4, 0.8)
+    expr = face.expression_vector({"jawOpen": 0.4})[None]
+    fit = FitResult(ident, expr, (np.eye(3), np.zeros(3), 1.0), 0.0)
+    ds = make_ds(0)
+    pts, _ = template("head", face)
+    with torch.no_grad():
+        assert torch.equal(encoded_face(face, fit, pts, ds), face(ident, expr)[0])
+        loop, _ = template("loop1", face)
+        assert torch.equal(encoded_face(face, fit, loop, ds), stylize(ds, ident, expr, loop)[0])
+
+
 def test_cli_exemplar_commands(tmp_path, capsys):
     from mi_lego.cli import main
 

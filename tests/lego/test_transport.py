@@ -72,6 +72,22 @@ def test_point_cloud_detail(faces_and_target):
     assert det.coverage > 0.8
 
 
+def test_a_cloud_sparser_than_the_template_carries_no_detail(faces_and_target):
+    """Fewer points than template vertices: the fitted face itself (weight 0), the style on top;
+    a denser cloud of the same surface is carried (test above)."""
+    from mi_lego.mesh import sample_points
+
+    m, base, target, tv, tf = faces_and_target
+    styl = base + 0.002
+    pts = sample_points(tv, tf, len(base) // 2, 0)
+    out, det = with_detail(styl, base, m.faces, pts, None, skin_mask(m.neutral, m))
+    np.testing.assert_array_equal(out.numpy(), styl.numpy())
+    assert det.coverage == 0.0
+    out2, det2 = with_detail(styl, base, m.faces, sample_points(tv, tf, 2 * len(base), 0), None,
+                             skin_mask(m.neutral, m))
+    assert det2.coverage > 0.8 and not np.allclose(out2.numpy(), styl.numpy())
+
+
 def test_missing_surface_fades_to_fit(faces_and_target):
     """A cropped target (front half only): the back of the head keeps the fitted face exactly."""
     m, base, target, _, _ = faces_and_target
