@@ -313,11 +313,11 @@ def _method_outputs(method: str, cfg: dict, t: dict, form: str, enc: _Encoded):
             a = stylize(_net(cfg["run"]), enc.identity, enc.expression, pts)[0]
             b = stylize(_ds(), enc.identity, enc.expression, pts)[0]
         if method in ("lego", "lego_vertex", "lego_readback"):  # the shipped pipeline (stylize_target)
+            from ..lego.stylize import encoded_face
             from ..lego.transport import with_detail
 
             f = t[f"{form}_f"]
-            with torch.no_grad():
-                fc = model(enc.identity, enc.expression)[0]            # the encoded face (encoded_face)
+            fc = encoded_face(model, enc, pts, b)                      # face(c) on the head template
             surf, _ = with_detail(fc, fc, model.faces, enc.to_model(t[f"{form}_v"]), f if len(f) else None,
                                   _skin())                             # S(c)
             out = surf + (a - b)

@@ -206,7 +206,7 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
         with torch.no_grad():
             base = stylize(ds, fit.identity, fit.expression, pts)[0]      # D_S(c)
             moved = 0 if expression is None else stylize(ds, fit.identity, expr, pts)[0] - base  # D_S(c') - D_S(c)
-        face_c = encoded_face(model, fit, pts, ds)
+        face_c = encoded_face(model, fit, pts, base)
         v_model = fit.to_model_frame(v_in)
         surf, det = with_detail(face_c, face_c, faces, v_model, f_in, skin_mask(pts, model))
         if transfer == "auto":
@@ -221,17 +221,19 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
     return {"verts": v, "faces": faces, "fit": fit, "detail": det, "transfer": transfer if detail else None}
 
 
-def encoded_face(model, fit: FitResult, pts: torch.Tensor, ds: torch.nn.Module) -> torch.Tensor:
+def encoded_face(model, fit: FitResult, pts: torch.Tensor, ds_face: torch.Tensor) -> torch.Tensor:
     """The face the coefficients describe, on the template points ``pts`` float32 (N, 3): the
     face model itself, ``face(c)``, when ``pts`` are its own vertices (the ``head`` template), else
-    D_S(c) (any other template; D_S's own error, 0.12 % of the diagonal, included).
+    ``ds_face``, D_S(c) on ``pts`` as the caller computed it (any other template; D_S's own error,
+    0.12 % of the diagonal, included). ``fit``: anything with ``identity`` / ``expression``.
 
     This is the face the target's surface is carried onto (:func:`mi_lego.lego.transport.with_detail`):
     with the ``mage+fit`` encoding the face model's face lies 0.05-0.10 % from the true vertices
     of a remeshed validation face, D_S(c) 0.13-0.16 % (``results/encode_study.md``)."""
-    own = pts.shape == model.neutral.shape and torch.equal(pts, model.neutral)
+    if not (pts.shape == model.neutral.shape and torch.equal(pts, model.neutral)):
+        return ds_face
     with torch.no_grad():
-        return model(fit.identity, fit.expression)[0] if own else stylize(ds, fit.identity, fit.expression, pts)[0]
+        return model(fit.identity, fit.expression)[0]
 
 
 def style_ds(style: Style) -> torch.nn.Module:

@@ -92,10 +92,11 @@ def test_encoded_face_is_the_face_model_on_its_own_topology(face, make_ds):
     fit = FitResult(ident, expr, (np.eye(3), np.zeros(3), 1.0), 0.0)
     ds = make_ds(0)
     pts, _ = template("head", face)
+    loop, _ = template("loop1", face)
     with torch.no_grad():
-        assert torch.equal(encoded_face(face, fit, pts, ds), face(ident, expr)[0])
-        loop, _ = template("loop1", face)
-        assert torch.equal(encoded_face(face, fit, loop, ds), stylize(ds, ident, expr, loop)[0])
+        assert torch.equal(encoded_face(face, fit, pts, stylize(ds, ident, expr, pts)[0]), face(ident, expr)[0])
+        on_loop = stylize(ds, ident, expr, loop)[0]
+        assert encoded_face(face, fit, loop, on_loop) is on_loop
 
 
 def test_cli_exemplar_commands(tmp_path, capsys):
