@@ -49,6 +49,7 @@ import torch
 
 from ..errors import MiLegoError
 from ..io import atomic_path, atomic_write_text
+from ..lego.fit import ENCODE_METHODS
 from ..resources import config, scene
 from .benchmark import FORM_GROUPS, FORMS, HELD_OUT_SEED, STYLES
 
@@ -70,9 +71,9 @@ ABLATION = {"none": {}, "no-style": {"style_loss": "none"}, "direct-style": {"st
             "paper-224": {"res": 224}}  # the paper's render size (issue 18: does it help?)
 
 
-#: Target encodings a table can use (:func:`mi_lego.lego.fit.fit_coefficients`); ``mage+fit`` is
-#: what ``mi-lego stylize`` does by default.
-ENCODINGS = ("mage", "fit", "mage+fit")
+#: Target encodings a table can use (:data:`mi_lego.lego.fit.ENCODE_METHODS` without ``auto``, so
+#: a table names the encoding it used); ``mage+fit`` is what ``mi-lego stylize`` does by default.
+ENCODINGS = tuple(m for m in ENCODE_METHODS if m != "auto")
 
 #: Bumped when :func:`_judge` gains a judge, so cached method rows are recomputed (2: surface error).
 JUDGES_VERSION = 2

@@ -4,8 +4,8 @@
 pass of the mesh-agnostic encoder, :mod:`mi_lego.mage`, then a rigid refinement onto the
 predicted face), by the optimisation fit :func:`fit_target`, or (the default while a MAGE
 ships) by the fit started from MAGE's coefficients and alignment, ``mage+fit``: MAGE finds the
-basin, the fit removes the 0.4-0.7 % of MAGE's error that is mostly sliding along the surface. For the fit, a target (mesh
-of any topology, or a point cloud) is
+basin, the fit removes the 0.4-0.7 % of MAGE's error that is mostly sliding along the surface.
+For the fit, a target (mesh of any topology, or a point cloud) is
 
 1. brought into the normalised frame (as is when its extent already matches the model's,
    else by its bounding box, :func:`mi_lego.mesh.normalize_to_frame`);
