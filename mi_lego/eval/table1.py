@@ -550,6 +550,7 @@ def build_tasks(cfg: Table1Config, out: Path):
     tasks = []
     # tasks that read the encodings name a non-MAGE one in their config, so their fingerprints
     # change with it (a MAGE table's cached tasks keep the fingerprints they were recorded with)
+    from ..lego import transport
     from ..lego.fit import FIT_VERSION
 
     enc = {} if cfg.encode == "mage" else {"encode": cfg.encode, "fit_version": FIT_VERSION}
@@ -576,11 +577,11 @@ def build_tasks(cfg: Table1Config, out: Path):
                 mcfg["run"] = str(run)
                 mcfg["run_sha256"] = _sha256(run / "D_T.pt")  # a re-fine-tuned D_T reruns its rows
                 if method == "lego":  # the surface carry's settings: changing them reruns the row
-                    from ..lego import transport
-
                     mcfg["detail"] = {"near": transport.NEAR, "far": transport.FAR, "k": transport.PLANE_K}
                 if method in ("lego", "lego_vertex", "lego_readback"):
                     mcfg["surface_base"] = "face"  # S(c) from the encoded face (was D_S(c)); reruns old rows
+                    # S(c) from the target's vertices (was its facets, docs/lego.md section 7)
+                    mcfg["carry"] = {"source": "vertices", "reach": transport.VERTEX_REACH, "k": transport.VERTEX_K}
                 if run.parent == ft_dir and f"finetune.{style}.{variant}" not in {t.key for t in tasks}:
                     # not shipped: fine-tuned once, cached in ft_dir (one task for rows sharing a D_T)
                     tasks.append(Task(f"finetune.{style}.{variant}", fn + "task_finetune",

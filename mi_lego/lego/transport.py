@@ -9,10 +9,14 @@ the output is the style applied to the target's *projection* onto the model, not
     out = S(c) + (D_T(c) - D_S(c)),    S(c) = the encoded face moved onto the target's surface,
 
 the encoded face being the face model's ``face(c)`` on its own topology, else ``D_S(c)``
-(:func:`mi_lego.lego.stylize.encoded_face`). ``S(c)`` shoots each template vertex along its
-normal onto the target (Mitsuba's ray tracer for meshes, falling back to the closest point where
-the ray grazes a seam; a local quadratic fit for point clouds at least as dense as the template;
-a sparser cloud carries nothing). The style displacement ``D_T(c) - D_S(c)`` is unchanged (so
+(:func:`mi_lego.lego.stylize.encoded_face`). ``S(c)`` moves each template vertex along its
+normal by the target's own offset from the encoded face, read from the target's *vertices* (or a
+cloud's points), which lie on the true surface whatever the triangles between them do: each gives
+its signed distance to the encoded face at its closest point there, and a Gaussian of the targets'
+spacing spreads those offsets onto the template. Reading the target's *triangles* instead
+(``source="facets"``: a ray along the normal onto them) follows a coarse remesh's chords, which
+cut the true surface by up to 0.57 % of the diagonal around the eyes and nose (docs/lego.md
+section 7). The style displacement ``D_T(c) - D_S(c)`` is unchanged (so
 Table 1's style fraction is too); the identity is the target's own surface wherever the target
 has one near the encoded face, fading back to it where it has none (a cropped scan, holes).
 Vertices behind the skin (eyeballs, teeth, mouth socket) follow the skin vertex nearest to them,
@@ -36,6 +40,11 @@ NEAR, FAR = 0.015, 0.04
 #: Neighbours of the local surface fit for point-cloud targets (chosen on validation faces, seed
 #: 5000, 5k-point clouds: GT surface error 0.183 % at 12 against 0.214 % at 24 and worse beyond).
 PLANE_K = 12
+#: Reach of the vertex carry, in target spacings h (Gaussian of width h; chosen on validation
+#: faces, seed 5000).
+VERTEX_REACH = 2.0
+#: At most this many target vertices per template vertex (a 2 h disc holds about 13).
+VERTEX_K = 32
 
 
 @dataclass
@@ -131,9 +140,55 @@ def skin_mask(points: torch.Tensor, model) -> np.ndarray:
     return i < FACE_SURFACE_VERTS
 
 
+def _vertex_offsets(p: np.ndarray, nv: np.ndarray, base: np.ndarray, faces: np.ndarray, skin_faces: np.ndarray,
+                    target_verts: np.ndarray, max_dist: float) -> np.ndarray:
+    """Signed offset (N,) along the normals ``nv`` of the template points ``p`` (the valid vertices
+    of ``base``), interpolated from the target's *vertices* (inf where no target vertex is near).
+
+    Each target vertex, which lies on the true surface whatever its triangles do, gives its signed
+    distance to ``base`` (the sign of its closest ``base`` triangle's normal); those offsets, kept
+    where the closest point is on a skin triangle, within ``max_dist`` and not past ``base``'s
+    border, are spread onto the template points with Gaussian weights of width h (the targets'
+    median spacing) within :data:`VERTEX_REACH` h, from points whose triangle faces the same way
+    (so the two lips, or a lid and its eyeball, do not mix)."""
+    from scipy.spatial import cKDTree
+
+    from ..mesh.registration import closest_points
+
+    d2, fi, bary = closest_points(target_verts, base, faces)
+    cp = np.einsum("nk,nkd->nd", bary, base[faces[fi]])
+    e = np.cross(base[faces[:, 1]] - base[faces[:, 0]], base[faces[:, 2]] - base[faces[:, 0]])
+    fn = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-20)
+    fn = fn[fi]
+    r = np.sqrt(d2)
+    along = ((target_verts - cp) * fn).sum(1)
+    # the distance itself, signed: over a convex edge or corner (the nose tip) the closest point is
+    # on it and the offset leaves it between the triangles' normals; past base's border it leaves
+    # tangentially (|along| << r), and that vertex is not over the face
+    off = np.where(along < 0, -r, r)
+    keep = skin_faces[fi] & (r <= max_dist) & (np.abs(along) >= 0.5 * r - 1e-3 * max_dist)
+    out = np.full(len(p), np.inf)
+    if keep.sum() < 2:
+        return out
+    cp, fn, off = cp[keep], fn[keep], off[keep]
+    tree = cKDTree(cp)
+    h = float(np.median(tree.query(cp, 2)[0][:, 1]))
+    h = max(h, 1e-6 * max_dist)
+    dd, j = tree.query(p, k=min(VERTEX_K, len(cp)), distance_upper_bound=VERTEX_REACH * h)
+    dd, j = dd.reshape(len(p), -1), j.reshape(len(p), -1)
+    near = np.isfinite(dd)
+    j = np.where(near, j, 0)
+    w = np.where(near & ((fn[j] * nv[:, None]).sum(-1) > 0.5), np.exp(-(dd * dd) / (2 * h * h)), 0.0)
+    wsum = w.sum(1)
+    num = (w * off[j]).sum(1)
+    has = wsum > 1e-12
+    out[has] = num[has] / wsum[has]
+    return out
+
+
 def carry_detail(stylized: torch.Tensor, base: torch.Tensor, faces: torch.Tensor | np.ndarray,
                  target_verts: np.ndarray, target_faces: np.ndarray | None, skin: np.ndarray,
-                 near: float = NEAR, far: float = FAR) -> tuple[torch.Tensor, Detail]:
+                 near: float = NEAR, far: float = FAR, source: str = "vertices") -> tuple[torch.Tensor, Detail]:
     """``S(c) + (stylized - base)``: the stylized face with the target's own surface.
 
     Args:
@@ -145,10 +200,17 @@ def carry_detail(stylized: torch.Tensor, base: torch.Tensor, faces: torch.Tensor
         skin: bool (N,) from :func:`skin_mask`.
         near, far: full detail within ``near``, none beyond ``far`` (fractions of the diagonal
             of ``base``), smooth in between.
+        source: ``"vertices"`` (default): the detail is read from the target's vertices or points
+            (:func:`_vertex_offsets`); ``"facets"``: from its surface, shooting each template
+            vertex along its normal onto the target's triangles (Mitsuba's ray tracer; a local
+            quadratic fit for a cloud). The facets follow a coarse remesh's chords, which cut the
+            true surface (docs/lego.md section 7).
     Returns the float32 (N, 3) stylized face with detail and a :class:`Detail` record.
     """
     from ..mesh.ops import vertex_normals
 
+    if source not in ("vertices", "facets"):
+        raise ValueError(f"carry_detail: source must be 'vertices' or 'facets', not {source!r}")
     b = base.detach().double().numpy()
     s = stylized.detach().double().numpy()
     tv = np.asarray(target_verts, np.float64)
@@ -156,14 +218,22 @@ def carry_detail(stylized: torch.Tensor, base: torch.Tensor, faces: torch.Tensor
         raise ValueError("carry_detail: the target needs >= 3 finite vertices")
     diag = float(np.linalg.norm(b.max(0) - b.min(0)))
     lo, hi = near * diag, far * diag
-    n = vertex_normals(torch.from_numpy(b).float()[None], torch.as_tensor(np.asarray(faces), dtype=torch.long))[0]
+    tri = np.asarray(faces, np.int64)
+    n = vertex_normals(torch.from_numpy(b).float()[None], torch.as_tensor(tri, dtype=torch.long))[0]
     n = n.double().numpy()
     valid = skin & (np.linalg.norm(n, axis=1) > 0.5)
     dist = np.full(len(b), np.inf)
     move = np.zeros_like(b)                              # onto the target's surface, before fading
     if valid.any():
         p, nv = b[valid], n[valid]
-        if target_faces is not None and len(target_faces):
+        if source == "vertices":
+            used = tv
+            if target_faces is not None and len(target_faces):   # a crop's unreferenced vertices are no surface
+                used = tv[np.unique(np.asarray(target_faces, np.int64))]
+            t = _vertex_offsets(p, nv, b, tri, np.asarray(skin, bool)[tri].all(1), used, hi)
+            dist[valid] = np.abs(t)
+            move[valid] = np.where(np.isfinite(t), t, 0.0)[:, None] * nv
+        elif target_faces is not None and len(target_faces):
             from ..mesh.registration import closest_points
 
             tf = np.asarray(target_faces, np.int64)
@@ -205,20 +275,12 @@ def same_topology(target_verts: np.ndarray, target_faces: np.ndarray | None, fac
 def with_detail(stylized: torch.Tensor, base: torch.Tensor, faces, target_verts: np.ndarray,
                 target_faces: np.ndarray | None, skin: np.ndarray, near: float = NEAR,
                 far: float = FAR) -> tuple[torch.Tensor, Detail]:
-    """:func:`carry_detail`, or for a target of the template's own topology (:func:`same_topology`)
-    exactly ``target + (stylized - base)``, or for a point cloud with fewer points than the
-    template has vertices ``stylized`` itself (no detail: weight 0). Arguments as for :func:`carry_detail`; the target is
-    in the normalised model frame and has ``len(stylized)`` vertices in the second case."""
+    """:func:`carry_detail` (from the target's vertices or points), or for a target of the
+    template's own topology (:func:`same_topology`) exactly ``target + (stylized - base)``.
+    Arguments as for :func:`carry_detail`; the target is in the normalised model frame."""
     if same_topology(target_verts, target_faces, faces, len(base)):
         tv = torch.as_tensor(np.asarray(target_verts, np.float32))
         n = len(tv)
         return (tv + (stylized - base).detach().float(),
                 Detail(np.ones(n, np.float32), np.zeros(n, np.float32), np.asarray(skin, bool)))
-    if target_faces is None and len(target_verts) < len(base):
-        # a cloud sparser than the template resolves nothing finer than the fitted face: on
-        # validation faces (seed 5000, 5k points, mage+fit) its local fits put the face 0.36 % from
-        # the truth against the fitted face's own 0.26 % (docs/lego.md section 7)
-        n = len(base)
-        return (stylized.detach().float().clone(),
-                Detail(np.zeros(n, np.float32), np.full(n, np.inf, np.float32), np.asarray(skin, bool)))
     return carry_detail(stylized, base, faces, target_verts, target_faces, skin, near, far)

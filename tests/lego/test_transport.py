@@ -40,22 +40,48 @@ def test_same_topology_is_exact(head_model, faces_and_target):
 
 
 def test_mesh_detail_lands_on_target_surface(faces_and_target):
+    """Loop-1 target with a bump off the model's span, carried onto the (bump-free) fitted face.
+
+    The default carry reads the target's *vertices* and lands on the true (bumped) surface; the
+    facet carry lands exactly on the target's triangles, whose chords cut that surface."""
     m, base, target, tv, tf = faces_and_target
     skin = skin_mask(m.neutral, m)
+    f = m.faces.numpy()
     assert not same_topology(tv, tf, m.faces, len(base))
-    out, det = carry_detail(base, base, m.faces, tv, tf, skin)  # no style: out should be the target
-    face = np.arange(len(base)) < 6706
-    before = _point_surface_distance(base.numpy()[face & skin], tv, tf)
-    after = _point_surface_distance(out.numpy()[face & skin], tv, tf)
-    # the bump is 0.01 units at the tip; the projected face lies on the target
+    face = (np.arange(len(base)) < 6706) & skin
+    before = _point_surface_distance(base.numpy()[face], target, f)
+    out, det = carry_detail(base, base, m.faces, tv, tf, skin)      # no style: out should be the target
+    facets, _ = carry_detail(base, base, m.faces, tv, tf, skin, source="facets")
+    after = _point_surface_distance(out.numpy()[face], target, f)
+    after_facets = _point_surface_distance(facets.numpy()[face], target, f)
+    # the bump is 0.01 units at the tip; the carried face lies on the true surface
     assert before.max() > 0.008
-    assert after.mean() < 0.1 * before.mean() and after.max() < 2e-3, (before.mean(), after.mean(), after.max())
+    assert after.mean() < 0.45 * before.mean() and after.max() < 3e-3, (before.mean(), after.mean(), after.max())
+    assert after.mean() < after_facets.mean(), (after.mean(), after_facets.mean())
+    # per vertex too: closer to the true positions than the facet carry
+    err = lambda x: np.linalg.norm(x.numpy() - target, axis=1)[face].mean()  # noqa: E731
+    assert err(out) < err(facets) < np.linalg.norm(base.numpy() - target, axis=1)[face].mean() * 1.1
+    on_facets = _point_surface_distance(facets.numpy()[face], tv, tf)
+    assert on_facets.mean() < 1e-5 and on_facets.max() < 2e-3, (on_facets.mean(), on_facets.max())
     assert det.coverage > 0.95
     # the style displacement is added unchanged on top
     d = torch.zeros_like(base)
     d[:, 1] = 0.004
     out2, _ = carry_detail(base + d, base, m.faces, tv, tf, skin)
     np.testing.assert_allclose((out2 - out).numpy(), d.numpy(), atol=1e-6)
+
+
+def test_vertex_carry_reads_vertices_not_facets(faces_and_target):
+    """The target's vertices on the true surface, its triangles replaced by a coarse fan that cuts
+    it: the vertex carry does not see the triangles (same output for any triangulation)."""
+    m, base, target, tv, tf = faces_and_target
+    skin = skin_mask(m.neutral, m)
+    flipped = tf[:, [0, 2, 1]]
+    a, _ = carry_detail(base, base, m.faces, tv, tf, skin)
+    b, _ = carry_detail(base, base, m.faces, tv, flipped, skin)
+    np.testing.assert_array_equal(a.numpy(), b.numpy())
+    with pytest.raises(ValueError, match="source"):
+        carry_detail(base, base, m.faces, tv, tf, skin, source="rays")
 
 
 def test_point_cloud_detail(faces_and_target):
@@ -68,24 +94,26 @@ def test_point_cloud_detail(faces_and_target):
     near_tip = np.linalg.norm(base.numpy() - base.numpy()[m.landmarks[30].item()], axis=1) < 0.05
     before = _point_surface_distance(base.numpy()[near_tip], tv, tf)
     after = _point_surface_distance(out.numpy()[near_tip], tv, tf)
-    assert after.mean() < 0.25 * before.mean(), (before.mean(), after.mean())
+    assert after.mean() < 0.2 * before.mean(), (before.mean(), after.mean())
     assert det.coverage > 0.8
 
 
-def test_a_cloud_sparser_than_the_template_carries_no_detail(faces_and_target):
-    """Fewer points than template vertices: the fitted face itself (weight 0), the style on top;
-    a denser cloud of the same surface is carried (test above)."""
+def test_a_sparse_cloud_carries_detail(faces_and_target):
+    """Half as many points as template vertices: each point's offset still reaches the template
+    (a 2 h Gaussian of the points' spacing h), so the bump is carried, the style on top."""
     from mi_lego.mesh import sample_points
 
     m, base, target, tv, tf = faces_and_target
+    skin = skin_mask(m.neutral, m)
     styl = base + 0.002
     pts = sample_points(tv, tf, len(base) // 2, 0)
-    out, det = with_detail(styl, base, m.faces, pts, None, skin_mask(m.neutral, m))
-    np.testing.assert_array_equal(out.numpy(), styl.numpy())
-    assert det.coverage == 0.0
-    out2, det2 = with_detail(styl, base, m.faces, sample_points(tv, tf, 2 * len(base), 0), None,
-                             skin_mask(m.neutral, m))
-    assert det2.coverage > 0.8 and not np.allclose(out2.numpy(), styl.numpy())
+    out, det = with_detail(styl, base, m.faces, pts, None, skin)
+    near_tip = np.linalg.norm(base.numpy() - base.numpy()[m.landmarks[30].item()], axis=1) < 0.05
+    f = m.faces.numpy()
+    before = _point_surface_distance(base.numpy()[near_tip], target, f)
+    after = _point_surface_distance((out - 0.002).numpy()[near_tip], target, f)
+    assert after.mean() < 0.3 * before.mean(), (before.mean(), after.mean())
+    assert det.coverage > 0.8
 
 
 def test_missing_surface_fades_to_fit(faces_and_target):
