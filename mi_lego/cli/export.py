@@ -22,6 +22,8 @@ def register(sub) -> None:
     p.add_argument("--bake", action="store_true",
                    help="add in-between (corrective) targets so the clip matches D_T at every key frame")
     p.add_argument("--no-uv", action="store_true", help="leave out texture coordinates")
+    p.add_argument("--no-detail", action="store_true",
+                   help="rest pose D_T(c) only (the paper's output) instead of the target's own surface under the style")
     _add_encode(p)
     p.set_defaults(func=export)
 
@@ -38,7 +40,7 @@ def export(args) -> int:
 
     clip = None if args.no_clip else parse_ranges(args.clip)
     r = export_face(args.out, args.style, args.target, args.template, args.albedo, clip, args.frames, args.fps,
-                    args.bake, uv=not args.no_uv, encode=args.encode, mage=args.mage)
+                    args.bake, uv=not args.no_uv, encode=args.encode, mage=args.mage, detail=not args.no_detail)
     print(format_report(r))
     return 0
 

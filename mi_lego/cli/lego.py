@@ -88,6 +88,8 @@ def register(sub) -> None:
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--out", required=True, help="folder (OBJ sequence, frames, GIF) or FILE.glb / .gltf (a rig + the clip)")
     p.add_argument("--bake", action="store_true", help="with --out *.glb: in-between targets match D_T at every frame")
+    p.add_argument("--no-detail", action="store_true",
+                   help="animate D_T(c) only (the paper's output) instead of the target's own surface under the style")
     _add_encode(p)
     p.set_defaults(func=animate)
 
@@ -274,18 +276,26 @@ def animate(args) -> int:
     from ..lego.stylize import animate as run, load_style, parse_ranges
 
     model = FaceModel("head")
+    style, ranges = load_style(args.style), parse_ranges(args.expressions)
     if Path(args.out).suffix.lower() in (".glb", ".gltf"):  # a glTF rig with the sweep as its clip
         from ..export import export_face, format_report
 
-        ranges, style = parse_ranges(args.expressions), load_style(args.style)
-        ident, _ = _identity_of(args.target, model, args)
         print(format_report(export_face(args.out, style, args.target, args.template, clip=ranges, frames=args.frames,
-                                        bake=args.bake, model=model, identity=ident)))
+                                        bake=args.bake, model=model, encode=args.encode, mage=args.mage,
+                                        detail=not args.no_detail)))
         return 0
-    ident, _ = _identity_of(args.target, model, args)
-    run(load_style(args.style), ident, parse_ranges(args.expressions), args.frames, args.out,
-               args.template, model, render=not args.no_render, res=args.res)
-    print(f"animate: {args.frames} frames -> {args.out}" + ("" if args.no_render else " (animation.gif)"))
+    offset, surface = None, "D_T(c)"
+    if args.target.startswith("identity:") or args.no_detail:
+        ident, _ = _identity_of(args.target, model, args)
+    else:  # the frames are what `mi-lego stylize` writes, under each frame's expression
+        from ..lego.stylize import surface_offset
+
+        so = surface_offset(args.target, style, args.template, model, args.encode, args.mage)
+        ident, offset = so["fit"].identity, so["offset"]
+        surface = f"the target's surface ({100 * so['detail'].coverage:.0f} % of the skin)"
+    run(style, ident, ranges, args.frames, args.out, args.template, model, render=not args.no_render,
+        res=args.res, offset=offset)
+    print(f"animate: {args.frames} frames of {surface} -> {args.out}" + ("" if args.no_render else " (animation.gif)"))
     return 0
 
 

@@ -248,9 +248,15 @@ def export_face(out: str | os.PathLike, style=None, target: str = "identity:0", 
                 albedo: str | os.PathLike | None = None, clip: Mapping[str, tuple[float, float]] | None = DEMO_CLIP,
                 frames: int = 12, fps: float = 12.0, bake: bool = False, pairs=None, uv: bool = True,
                 encode: str = "auto", mage=None, model=None, identity: torch.Tensor | None = None,
-                clip_name: str | None = None) -> dict[str, Any]:
+                clip_name: str | None = None, detail: bool = True, offset: torch.Tensor | None = None) -> dict[str, Any]:
     """Write a stylized face (``style`` None: D_S) as .glb / .gltf with 53 ARKit morph targets and
     the animation ``clip`` (None: no animation); write the linearisation report next to it.
+
+    A mesh ``target`` with ``detail`` (default) gives the face ``mi-lego stylize`` writes, the
+    target's own surface under the style, as the rest pose: ``D_T(c) + offset``
+    (:func:`mi_lego.lego.stylize.surface_offset`; the morph targets are D_T's, which that offset
+    does not change). ``offset`` float32 (V, 3): given by the caller (with ``identity``) instead.
+    ``detail=False`` or ``identity:SEED``: ``D_T(c)``, the paper's output.
 
     Returns the report (also in ``report_path(out)``) plus ``files``."""
     from ..face import FaceModel
@@ -269,11 +275,26 @@ def export_face(out: str | os.PathLike, style=None, target: str = "identity:0", 
             model.expression_vector({bad[0]: 1.0})  # raises with a did-you-mean hint
     st = resolve_style(style)
     pts, faces, topo = resolve_template(tmpl, st, model)
-    if identity is None:
+    coverage = None
+    if identity is None and detail and not str(target).startswith("identity:") and len(faces):
+        from ..lego.stylize import surface_offset
+
+        if not Path(str(target)).is_file():
+            from ..mesh import MeshError
+
+            raise MeshError(f"target {target}: no such mesh file (or give identity:SEED)")
+        so = surface_offset(str(target), st, tmpl, model, encode, mage)
+        identity, offset = so["fit"].identity, so["offset"]
+        how, coverage = f"{so['fit'].method} (RMS {so['fit'].rms:.5f})", so["detail"].coverage
+    elif identity is None:
         identity, how = target_identity(target, model, encode, mage)
     else:
         how = "given"
     rig = build_rig(st.net, identity, pts, model, clip, frames, pairs, bake)
+    if offset is not None:  # the target's surface under the style; morph targets are deltas, unchanged
+        if tuple(offset.shape) != tuple(rig["base"].shape):
+            raise ExportError(f"offset has shape {tuple(offset.shape)}, the template {tuple(rig['base'].shape)}")
+        rig["base"] = rig["base"] + offset.to(rig["base"].dtype)
     base, targets = rig["base"].numpy(), rig["targets"].numpy()
     lo, hi = base.min(0), base.max(0)
     diag = float(np.linalg.norm(hi - lo))
@@ -336,6 +357,7 @@ def export_face(out: str | os.PathLike, style=None, target: str = "identity:0", 
         "error": "per-vertex distance |linear blend - D_T(c, w)| over the template's vertices",
         "summary": summary, "clip": clip_err, "exceeds": exceeds, "bake": bool(bake),
         "shapes": rig["shapes"], "pairs": rig["pairs"],
+        "surface": "target" if offset is not None else "D_T(c)", "detail_coverage": coverage,
     }
     if exceeds and not bake:
         report["advice"] = ("the linear blend is off D_T by more than 0.2 % of the diagonal; --bake writes the "
@@ -357,6 +379,10 @@ def format_report(r: Mapping[str, Any]) -> str:
     lines = [f"export: wrote {r['file']} ({r['gltf_vertices']} vertices, {r['faces']} triangles, "
              f"{r['blendshapes']} blend shapes{', UVs' if r['uv'] else ''}{', albedo' if r['albedo'] else ''}; "
              f"style {r['style']}, target {r['target']}, template {r['template']})"]
+    if r.get("surface") == "target":
+        cov = r.get("detail_coverage")
+        lines.append("  rest pose: the target's own surface under the style (as `mi-lego stylize`)"
+                     + (f", on {100 * cov:.0f} % of the skin" if cov is not None else ""))
     lines.append(f"linearisation error (normalised units; 0.2 % of the diagonal = {r['threshold']:.4f}):")
     for w in ("0.5", "1"):
         lines.append(f"  single shapes at {w}: {pick('shapes@' + w)}")

@@ -24,7 +24,7 @@ from ..io import atomic_path, atomic_write_text
 from ..mesh import save_mesh
 from ..resources import scene
 from .stylize import (STYLE_ASSETS, Style, StyleError, animate, load_style, render_front, stylize,  # noqa: F401
-                      stylize_target, template)
+                      stylize_target, surface_offset, template)
 
 #: The two shipped styles the demo shows (the most visible edits: several features, the cranium).
 DEMO_STYLES = ("caricature", "big_cranium")
@@ -191,9 +191,14 @@ def run_lego_demo(out: str | os.PathLike, styles: Sequence[str | os.PathLike | S
     overview = np.concatenate([np.concatenate(r, axis=1) for r in grid], axis=0)
     with atomic_path(out / "overview.png") as tmp:
         imageio.imwrite(tmp, overview, format="png")
+    # the first target as `mi-lego animate` gives it: the face stylize writes, under each frame's expression
+    _, v0, f0, _ = targets[0]
+    so = surface_offset((np.asarray(v0), None if f0 is None else np.asarray(f0)), loaded[0], "head", model,
+                        fit=fits["target_0"])
     anim = animate(loaded[0], fits["target_0"].identity, {"jawOpen": (0.0, 1.0), "mouthSmile_L": (0.0, 0.8)},
-                   frames, out / "animation", "head", model, res=res, spp=max(2, spp // 2))
-    summary["animation"] = {"style": loaded[0].name, "frames": frames, "mouth_opening": anim.get("mouth_opening")}
+                   frames, out / "animation", "head", model, res=res, spp=max(2, spp // 2), offset=so["offset"])
+    summary["animation"] = {"style": loaded[0].name, "frames": frames, "mouth_opening": anim.get("mouth_opening"),
+                            "surface": anim["surface"]}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
 

@@ -321,7 +321,7 @@ def default_encode_method() -> str:
     """``mage+fit`` when a trained MAGE ships (``mi_lego/assets/mage/mage.pt``), else ``fit``.
 
     MAGE alone leaves its vertices slid along the surface by 0.4-0.7 % of the diagonal; the fit
-    started from it brings that to 0.03-0.22 % on held-out faces of the face model for 2-3 s more
+    started from it brings that to 0.03-0.22 % on held-out faces of the face model for 2-4 s more
     (``docs/lego.md`` section 4, ``results/encode_study.md``)."""
     from ..mage.model import DEFAULT_CHECKPOINT
 

@@ -221,6 +221,35 @@ def stylize_target(target, style: Style, tmpl: str | os.PathLike = "head", model
     return {"verts": v, "faces": faces, "fit": fit, "detail": det, "transfer": transfer if detail else None}
 
 
+def surface_offset(target, style: Style, tmpl: str | os.PathLike = "head", model=None, encode: str = "auto",
+                   mage=None, fit: FitResult | None = None, transfer: str = "warp") -> dict[str, Any]:
+    """What :func:`stylize_target` adds to ``D_T(c)``, as one offset for animating or rigging the
+    shipped output: ``offset`` float32 (N, 3), normalised model frame, such that for every
+    expression e ``D_T(c_id, e) + offset`` is ``stylize_target(target, style, expression=e)``.
+
+    That holds because D_T - D_S is one field of the template position (the style does not change
+    with the expression, docs/lego.md section 7): ``stylize_target`` at e is ``S(c) + D_S(c_e) -
+    D_S(c) + s(x*)`` and ``D_T(c_e) = D_S(c_e) + s(x)``, so their difference does not depend on e
+    (checked by tests/lego/test_stylize.py). Taken at the neutral expression. A style that is D_S
+    itself (``s = 0``), or one whose checkpoint records no exemplar, reads the style per vertex
+    (``transfer="vertex"``; the warp needs the exemplar's coefficients).
+
+    Returns ``{"offset", "fit": FitResult, "detail": Detail, "transfer"}``."""
+    from ..face import FaceModel
+
+    model = model or FaceModel("head")
+    v_in, f_in = _target_arrays(target)
+    fit = fit if fit is not None else fit_coefficients((v_in, f_in), model, None, encode, mage)
+    pts, _ = template(tmpl, model)
+    zero = torch.zeros(1, model.n_expression)
+    if not style.has_reference:
+        transfer = "vertex"
+    r = stylize_target((v_in, f_in), style, tmpl, model, expression=zero, fit=fit, transfer=transfer)
+    with torch.no_grad():
+        plain = stylize(style.net, fit.identity, zero, pts)[0]
+    return {"offset": (r["verts"] - plain).float(), "fit": fit, "detail": r["detail"], "transfer": r["transfer"]}
+
+
 def encoded_face(model, fit: FitResult, pts: torch.Tensor, ds_face: torch.Tensor) -> torch.Tensor:
     """The face the coefficients describe, on the template points ``pts`` float32 (N, 3): the
     face model itself, ``face(c)``, when ``pts`` are its own vertices (the ``head`` template), else
@@ -307,12 +336,15 @@ def render_front(verts: torch.Tensor, faces: torch.Tensor, res: int = 256, spp: 
 
 def animate(style: Style, identity: torch.Tensor, ranges: Mapping[str, tuple[float, float]], frames: int,
             out: str | os.PathLike, tmpl: str | os.PathLike = "head", model=None, base_expression=None,
-            render: bool = True, res: int = 192, spp: int = 4, fps: int = 12) -> dict[str, Any]:
+            render: bool = True, res: int = 192, spp: int = 4, fps: int = 12,
+            offset: torch.Tensor | None = None) -> dict[str, Any]:
     """Animate a stylized face: ``out/frame_XXX.obj``, ``out/frame_XXX.png``, ``out/animation.gif``,
     ``out/animation.json`` (weights per frame, mouth opening).
 
-    ``identity`` (1, n_id); ``ranges``: from :func:`parse_ranges`. Returns the json dict plus
-    ``verts`` (frames, N, 3)."""
+    ``identity`` (1, n_id); ``ranges``: from :func:`parse_ranges`; ``offset`` float32 (N, 3) added
+    to every frame (:func:`surface_offset`: the frames are then ``stylize_target``'s output, the
+    target's own surface under the style; None: ``D_T(c)``, the paper's output). Returns the json
+    dict plus ``verts`` (frames, N, 3)."""
     from ..face import FaceModel
 
     model = model or FaceModel("head")
@@ -321,10 +353,15 @@ def animate(style: Style, identity: torch.Tensor, ranges: Mapping[str, tuple[flo
     pts, faces = template(tmpl, model)
     expr = expression_sweep(model, ranges, frames, base_expression)
     verts = stylize(style.net, identity.reshape(1, -1).expand(frames, -1), expr, pts)
+    if offset is not None:
+        if tuple(offset.shape) != tuple(pts.shape):
+            raise StyleError(f"animate: offset has shape {tuple(offset.shape)}, the template {tuple(pts.shape)}")
+        verts = verts + offset[None].to(verts.dtype)
     for i in range(frames):
         save_mesh(out / f"frame_{i:03d}.obj", verts[i], faces if len(faces) else None)
     info: dict[str, Any] = {"style": style.name, "template": str(tmpl), "frames": frames,
-                            "ranges": {k: list(v) for k, v in ranges.items()}}
+                            "ranges": {k: list(v) for k, v in ranges.items()},
+                            "surface": "target" if offset is not None else "D_T(c)"}
     if str(tmpl) in ("head", "narrow", "loop1"):
         info["mouth_opening"] = mouth_opening(verts, model).tolist()
     if render and len(faces):

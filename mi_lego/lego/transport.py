@@ -50,8 +50,9 @@ VERTEX_K = 32
 @dataclass
 class Detail:
     """What :func:`carry_detail` did: ``weight`` float32 (N,) in [0, 1] per template vertex
-    (1: the target's surface, 0: the fitted face), ``distance`` float32 (N,) normalised units to
-    the target's surface (along the normal, or to the closest point; inf: none), ``skin`` bool (N,)."""
+    (1: the target's surface, 0: the fitted face), ``distance`` float32 (N,) normalised units from
+    the fitted face to the target's surface (the interpolated offset's size with the vertex carry;
+    along the normal or to the closest point with the facet carry; inf: none), ``skin`` bool (N,)."""
 
     weight: np.ndarray
     distance: np.ndarray

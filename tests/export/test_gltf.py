@@ -152,3 +152,40 @@ def test_cli_animate_writes_glb(tmp_path, capsys, model):
 
     i = validate(out)[0]["issues"]
     assert (i["numErrors"], i["numWarnings"]) == (0, 0), i["messages"]
+
+
+def test_mesh_target_rest_pose_is_the_stylized_target(tmp_path, model):
+    """A mesh target: the rest pose is what ``mi-lego stylize`` writes (the target's own surface
+    under the style), the morph targets D_T's; ``detail=False``: D_T(c), the paper's output."""
+    from mi_lego.export import export_face, format_report
+    from mi_lego.lego.stylize import load_style, stylize, stylize_target
+    from mi_lego.mesh import loop_subdivide, save_mesh
+
+    with torch.no_grad():
+        v = model(model.sample_identity(1, 23, 0.8))[0].numpy()
+    tv, tf = loop_subdivide(v, model.faces.numpy(), 1)
+    path = tmp_path / "target.obj"
+    save_mesh(path, torch.from_numpy(tv), torch.from_numpy(tf))
+    style = load_style("big_eyes")
+    r = export_face(tmp_path / "t.glb", style, str(path), clip=None, model=model, uv=False)
+    assert r["surface"] == "target" and r["detail_coverage"] > 0.9
+    assert "the target's own surface" in format_report(r)
+    g, arr = _load(tmp_path / "t.glb")
+    prim = g.meshes[0].primitives[0]
+    pos = arr(prim.attributes.POSITION)
+    ident = torch.tensor(g.asset.extras["mi_lego"]["identity"], dtype=torch.float32)[None]
+    from mi_lego.lego.fit import fit_coefficients
+
+    fit = fit_coefficients(str(path), model, method="auto")
+    assert torch.allclose(fit.identity, ident, atol=1e-6)     # the same encoding as stylize
+    want = stylize_target(str(path), style, "head", model, expression=torch.zeros(1, 53), fit=fit)["verts"]
+    np.testing.assert_allclose(pos, want.numpy(), atol=2e-5)
+    k = list(model.expression_names).index("jawOpen")
+    E = torch.zeros(2, 53)
+    E[1, k] = 1.0
+    ref = stylize(style.net, ident.expand(2, -1), E, model.neutral)
+    np.testing.assert_allclose(arr(prim.targets[k]["POSITION"]), (ref[1] - ref[0]).numpy(), atol=2e-6)
+    r2 = export_face(tmp_path / "p.glb", style, str(path), clip=None, model=model, uv=False, detail=False)
+    assert r2["surface"] == "D_T(c)"
+    g2, arr2 = _load(tmp_path / "p.glb")
+    np.testing.assert_allclose(arr2(g2.meshes[0].primitives[0].attributes.POSITION), ref[0].numpy(), atol=1e-6)

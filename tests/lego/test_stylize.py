@@ -107,3 +107,36 @@ def test_cli_exemplar_commands(tmp_path, capsys):
     assert main(["exemplar", "check", str(tmp_path / "ex")]) == 2
     assert "M_T.obj is missing" in capsys.readouterr().err
     assert main(["stylize", "x.obj", "--style", str(tmp_path / "nothing"), "--out", str(tmp_path / "o.obj")]) == 2
+
+
+def test_surface_offset_animates_the_stylized_target(face, tmp_path):
+    """``D_T(c, e) + surface_offset`` is ``stylize_target(expression=e)`` for every expression e, so
+    ``animate`` / ``export`` of a mesh target give the face ``stylize`` writes, under each frame's
+    expression (D_T - D_S does not change with the expression)."""
+    from mi_lego.lego.stylize import StyleError, load_style, stylize_target, surface_offset
+    from mi_lego.mesh import loop_subdivide
+
+    style = load_style("big_eyes")
+    with torch.no_grad():
+        v = face(face.sample_identity(1, 21, 0.8))[0].numpy()
+    tv, tf = loop_subdivide(v, face.faces.numpy(), 1)         # another topology: the carry matters
+    so = surface_offset((tv, tf), style, "head", face)
+    assert so["transfer"] == "warp" and so["detail"].coverage > 0.9
+    ident = so["fit"].identity
+    smile = face.expression_vector({"jawOpen": 0.6, "mouthSmile_L": 0.4})[None]
+    for e in (torch.zeros(1, 53), smile):
+        want = stylize_target((tv, tf), style, "head", face, expression=e, fit=so["fit"])["verts"]
+        got = stylize(style.net, ident, e, face.neutral)[0] + so["offset"]
+        assert float((got - want).abs().max()) < 2e-5
+    plain = stylize(style.net, ident, torch.zeros(1, 53), face.neutral)[0]
+    # the offset is not nothing: the target's surface and the warp read-out differ from D_T(c)
+    assert float(so["offset"].norm(dim=1).max()) > 1e-3
+    info = animate(style, ident, {"jawOpen": (0.0, 0.6)}, 2, tmp_path, "head", face, render=False,
+                   offset=so["offset"])
+    last = stylize_target((tv, tf), style, "head", face, expression=face.expression_vector({"jawOpen": 0.6})[None],
+                          fit=so["fit"])["verts"]
+    assert info["surface"] == "target" and float((info["verts"][-1] - last).abs().max()) < 2e-5
+    np.testing.assert_allclose(info["verts"][0].numpy(), (plain + so["offset"]).numpy(), atol=1e-6)
+    with pytest.raises(StyleError, match="offset has shape"):
+        animate(style, ident, {"jawOpen": (0.0, 0.6)}, 2, tmp_path, "head", face, render=False,
+                offset=so["offset"][:10])
