@@ -16,7 +16,7 @@ import numpy as np
 
 GROUP_TITLES = {"original": "original", "loop": "Loop-1", "simplified": "simplified 1/4",
                 "other": "other (isotropic, points)", "all": "all forms"}
-METHOD_TITLES = {"lego": "LeGO (shipped: D_T + the target's surface, landmark-warp read-out)",
+METHOD_TITLES = {"lego": "LeGO (shipped, geometric terms only: D_T + the target's surface, landmark-warp read-out)",
                  "lego_vertex": "LeGO, the style read at each vertex's own template point",
                  "lego_readback": "LeGO, read back at the true vertex positions (as Deformation Transfer is)",
                  "lego_no-detail": "LeGO, D_T(c) output (no target surface)",

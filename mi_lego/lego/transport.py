@@ -154,13 +154,12 @@ def _vertex_offsets(p: np.ndarray, nv: np.ndarray, base: np.ndarray, faces: np.n
     (so the two lips, or a lid and its eyeball, do not mix)."""
     from scipy.spatial import cKDTree
 
+    from ..mesh.ops import face_normals
     from ..mesh.registration import closest_points
 
     d2, fi, bary = closest_points(target_verts, base, faces)
     cp = np.einsum("nk,nkd->nd", bary, base[faces[fi]])
-    e = np.cross(base[faces[:, 1]] - base[faces[:, 0]], base[faces[:, 2]] - base[faces[:, 0]])
-    fn = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-20)
-    fn = fn[fi]
+    fn = face_normals(torch.from_numpy(base)[None], torch.from_numpy(faces))[0].numpy()[fi]
     r = np.sqrt(d2)
     along = ((target_verts - cp) * fn).sum(1)
     # the distance itself, signed: over a convex edge or corner (the nose tip) the closest point is
