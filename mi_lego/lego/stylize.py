@@ -227,10 +227,12 @@ def surface_offset(target, style: Style, tmpl: str | os.PathLike = "head", model
     shipped output: ``offset`` float32 (N, 3), normalised model frame, such that for every
     expression e ``D_T(c_id, e) + offset`` is ``stylize_target(target, style, expression=e)``.
 
-    That holds because D_T - D_S is one field of the template position (the style does not change
-    with the expression, docs/lego.md section 7): ``stylize_target`` at e is ``S(c) + D_S(c_e) -
-    D_S(c) + s(x*)`` and ``D_T(c_e) = D_S(c_e) + s(x)``, so their difference does not depend on e
-    (checked by tests/lego/test_stylize.py). Taken at the neutral expression. A style that is D_S
+    That holds when D_T - D_S is one field of the template position, as for every D_T of the
+    shipped method (the style does not change with the expression, docs/lego.md section 7):
+    ``stylize_target`` at e is ``S(c) + D_S(c_e) - D_S(c) + s(x*)`` and ``D_T(c_e) = D_S(c_e) +
+    s(x)``, so their difference does not depend on e (checked by tests/lego/test_stylize.py). For a
+    D_T whose style changes with the expression (the paper's losses) it is the neutral pose's offset,
+    carried unchanged. Taken at the neutral expression. A style that is D_S
     itself (``s = 0``), or one whose checkpoint records no exemplar, reads the style per vertex
     (``transfer="vertex"``; the warp needs the exemplar's coefficients).
 
