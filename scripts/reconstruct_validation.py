@@ -225,9 +225,10 @@ def main() -> int:
         row = {"case": c["name"], "views": c["views"], "clutter": c["clutter"], "light": LIGHTS[c["light"]],
                "same": bool(c.get("same", False))}
         try:
+            kw = json.loads(args.refine_kw)
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
-                              progress=False, model=model, lm_offsets=not args.no_offsets,
-                              refine_kw=json.loads(args.refine_kw), same_camera=c.get("same", False),
+                              res=kw.pop("res", 160), progress=False, model=model, lm_offsets=not args.no_offsets,
+                              refine_kw=kw, same_camera=c.get("same", False),
                               same_expression=c.get("same", False))
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
@@ -275,6 +276,13 @@ def main() -> int:
         row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_contour)), float(np.mean(lm_inner))
         row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
         row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
+        # the fitted light against the photo's (camera space; photo 1): direction error and intensities
+        lt, lf = LIGHTS[c["light"]], rec["lighting"][0]
+        d_true = np.asarray(lt["sun_dir"], float) / np.linalg.norm(lt["sun_dir"])
+        d_fit = np.asarray(lf["sun_direction_camera"], float) / np.linalg.norm(lf["sun_direction_camera"])
+        row["sun_angle_deg"] = float(np.degrees(np.arccos(np.clip(d_true @ d_fit, -1.0, 1.0))))
+        row["sun_fit_rgb"], row["ambient_fit_rgb"] = lf["sun_irradiance_rgb"], lf["ambient_rgb"]
+        row["sun_true"], row["ambient_true"] = lt["sun"], lt["ambient"]
         rl, (sa, sb, m), truth_relit = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
         row["relit"] = rl
         # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
@@ -347,13 +355,17 @@ def markdown(rec) -> str:
                  f"{r['time_s']:.0f} |")
     L += ["", "What limits relighting and the landmarks: the relit PSNR with one of the two fitted parts replaced "
           "by the truth, and the landmark reprojection split into the jaw contour (0-16) and the inner 51 points.", "",
-          "| case | relit PSNR dB | with the true albedo | with the true mesh | landmarks % IOD | contour | inner |",
-          "|---|---|---|---|---|---|---|"]
+          "| case | relit PSNR dB | with the true albedo | with the true mesh | landmarks % IOD | contour | inner "
+          "| sun direction error deg | sun / ambient, fit (true) |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in rec["cases"]:
         if "error" not in r and "relit_true_albedo_psnr_db" in r:
+            lum = lambda x: float(np.mean(x))  # noqa: E731
             L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} | {r['relit_true_albedo_psnr_db']:.1f} | "
                      f"{r['relit_true_mesh_psnr_db']:.1f} | {r['landmark_pct_eye']:.2f} | "
-                     f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} |")
+                     f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
+                     f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
+                     f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
     s, t = rec["summary"], rec["targets"]
     yn = {True: "PASS", False: "FAIL"}
     L += ["", "## Against the targets", "",

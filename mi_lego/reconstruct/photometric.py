@@ -120,13 +120,23 @@ def _visible_in_mask(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop,
     return iu, iv, ok
 
 
-def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f: float, cx: float, cy: float):
-    """Direction the light travels (camera space, unit) from a first-order SH fit of the photo's
-    luminance against the normals of the vertices that project into the face mask."""
+def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f: float, cx: float, cy: float,
+                   search: bool = True):
+    """Direction the light travels (camera space, unit) from the photo's luminance at the vertices
+    that project into the face mask, against their normals.
+
+    ``search`` (default): the direction whose shading ``a + s max(0, n . l)`` (a, s >= 0; a robust
+    least-squares fit per direction) explains the luminance best, over a sphere of directions
+    (:func:`_search_light`). Else a first-order SH fit, ``lum ~ c0 + c . n``: linear, but a face's
+    normals point mostly at the camera, so ``c0`` and ``c_z`` trade off and attached shadows bias it
+    (on the tuning faces, identity seed 8100: 9-15 deg from the true light with the search against
+    15-23 deg, docs/reconstruct.md)."""
     iu, iv, ok = _visible_in_mask(verts_cam, normals_cam, crop, f, cx, cy)
     if ok.sum() < 50:
         return np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
     lum = crop.image[iv[ok], iu[ok]] @ np.array([0.2126, 0.7152, 0.0722])
+    if search:
+        return -_search_light(normals_cam[ok], lum)
     A = np.concatenate([np.ones((ok.sum(), 1)), normals_cam[ok]], 1)
     coef, *_ = np.linalg.lstsq(A, lum, rcond=None)
     d = coef[1:]
@@ -134,6 +144,46 @@ def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f
         d = np.array([0.0, 0.0, 1.0])
     d = d / np.linalg.norm(d)
     return -d  # travel direction: from the light toward the face
+
+
+def _shading_fit_error(n: np.ndarray, lum: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Robust residual (D,) of the best ``a + s max(0, n . l)`` (a >= 0, s > 0; two reweighted
+    least-squares rounds) for each unit direction toward the light ``L`` (D, 3); inf where the
+    fit needs a < 0 or s <= 0."""
+    S = np.clip(n @ L.T, 0.0, None)                                      # (N, D)
+    w = np.ones_like(S)
+    for _ in range(3):
+        sw, sx, sy = w.sum(0), (w * S).sum(0), (w * lum[:, None]).sum(0)
+        sxx, sxy = (w * S * S).sum(0), (w * S * lum[:, None]).sum(0)
+        det = np.maximum(sw * sxx - sx * sx, 1e-12)
+        s_ = (sw * sxy - sx * sy) / det
+        a = (sy - s_ * sx) / np.maximum(sw, 1e-12)
+        r = np.abs(a + s_ * S - lum[:, None])
+        w = 1.0 / np.sqrt(r + 1e-3)                                      # ~ L1: cast shadows, brows
+    return np.where((a >= 0) & (s_ > 0), r.sum(0), np.inf)
+
+
+def _search_light(n: np.ndarray, lum: np.ndarray, count: int = 1000) -> np.ndarray:
+    """Unit direction toward the light (3,) minimising :func:`_shading_fit_error`: a Fibonacci
+    sphere of ``count`` directions on the camera's side, then a finer one within 8 deg of the best."""
+    def fib(m):
+        k = np.arange(m) + 0.5
+        phi, th = np.arccos(1 - 2 * k / m), np.pi * (1 + 5 ** 0.5) * k
+        return np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], 1)
+
+    L = fib(count)
+    L = L[L[:, 2] > -0.2]                                                # lit from the camera's side (or grazing)
+    e = _shading_fit_error(n, lum, L)
+    if not np.isfinite(e).any():
+        return np.array([-0.3, 0.4, 1.0]) / np.linalg.norm([-0.3, 0.4, 1.0])
+    best = L[int(np.argmin(e))]
+    fine = fib(20000)
+    fine = fine[fine @ best > np.cos(np.radians(8.0))]
+    if len(fine):
+        ef = _shading_fit_error(n, lum, fine)
+        if np.isfinite(ef).any() and ef.min() < e.min():
+            best = fine[int(np.argmin(ef))]
+    return best
 
 
 def reestimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, albedo_v: np.ndarray, crop: Crop, f: float,
@@ -184,13 +234,14 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            iters: int = 60, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
            w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
-           share_expression: bool = False, progress=None, seed: int = 0) -> PhotoFit:
+           share_expression: bool = False, light_search: bool = True, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
     against the current albedo (:func:`reestimate_light`); 0: keep the first estimate.
     ``share_expression``: one expression for every photo (photo 1's initial one), as for a face that
-    holds still while the photos are taken."""
+    holds still while the photos are taken. ``light_search``: the initial light direction by a search
+    over directions (default) or by the first-order SH fit (:func:`estimate_light`)."""
     from .scene import PhotoScene
 
     P = len(crops)
@@ -217,7 +268,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         for p in range(P):
             vc = to_camera(v0[p], rvec[p], tvec[p])
             n = vertex_normals(vc, faces_t)
-            sun_dirs.append(estimate_light(vc.numpy(), n.numpy(), crops[p], *cam_info[p]))
+            sun_dirs.append(estimate_light(vc.numpy(), n.numpy(), crops[p], *cam_info[p], search=light_search))
             base.append(crops[p].image[crops[p].mask].mean(0))
             scenes[p].set_sun(sun_dirs[p])
     mean_col = np.mean(base, 0)

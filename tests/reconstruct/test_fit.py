@@ -120,6 +120,34 @@ def test_reestimate_light_recovers_direction():
     assert math.degrees(math.acos(np.clip(-d @ to_light, -1, 1))) < 3.0
 
 
+def test_estimate_light_search_beats_the_linear_fit():
+    """Normals facing the camera (as a face's do) under a light from above with ambient, 16 % of them
+    in attached shadow, a two-tone albedo: the direction search lands within 4 deg of the light
+    (the albedo's two tones are what keep it off); the first-order SH fit, biased by the clamp, is
+    farther off."""
+    from mi_lego.reconstruct.photometric import Crop, estimate_light
+
+    rng = np.random.default_rng(2)
+    res, f = 64, 80.0
+    iv, iu = np.mgrid[4:60, 4:60].reshape(2, -1)
+    z = 3.0
+    verts = np.stack([(iu + 0.5 - 32) * z / f, -(iv + 0.5 - 32) * z / f, np.full(iu.shape, -z)], 1)
+    n = rng.normal(0, 1.0, verts.shape)
+    n[:, 2] = np.abs(n[:, 2]) + 0.5
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    to_light = np.array([-0.1, 0.8, 0.7])
+    to_light /= np.linalg.norm(to_light)
+    alb = np.where((iu < 32)[:, None], 0.5, 0.4) * np.ones(3)
+    img = np.zeros((res, res, 3))
+    img[iv, iu] = alb * (0.4 + 2.2 * np.clip(n @ to_light, 0, None))[:, None]
+    crop = Crop(0.0, 0.0, 1.0, img.astype(np.float32), None, np.ones((res, res), bool), np.ones((res, res), bool))
+    angle = lambda d: math.degrees(math.acos(np.clip(-d @ to_light, -1, 1)))  # noqa: E731  (d: travel direction)
+    searched = angle(estimate_light(verts, n, crop, f, 32.0, 32.0))
+    linear = angle(estimate_light(verts, n, crop, f, 32.0, 32.0, search=False))
+    assert (n @ to_light < 0).mean() > 0.1
+    assert searched < 4.0 and linear > searched + 1.5, (searched, linear)
+
+
 def test_shared_focal_and_expression_across_views(setup):
     """Two views of one held expression from one camera: one focal length and one expression are
     fitted (the same in every camera / row), the landmarks still reproject to < 1 % of the eye
