@@ -93,30 +93,42 @@ def test_shipped_offsets_shape():
     assert 0 < np.abs(d).max() < 0.1
 
 
-def test_reestimate_light_recovers_direction():
-    """Shading a + s max(0, n . l) painted under a known light and a two-tone albedo: the re-estimate
-    from a start 25 deg off lands within 3 deg of the true direction."""
-    from mi_lego.reconstruct.photometric import Crop, reestimate_light
+F_PX = 80.0
 
-    rng = np.random.default_rng(1)
-    res, f = 64, 80.0
+
+def _painted(seed: int, to_light, albedo, sun: float):
+    """A 56 x 56 grid of camera-space points 3 units away, random normals facing the camera, painted
+    ``albedo(iu) * (0.4 + sun max(0, n . l))``: ``(verts, normals, albedo (N, 3), Crop, unit l)``."""
+    from mi_lego.reconstruct.photometric import Crop
+
+    rng = np.random.default_rng(seed)
+    res = 64
     iv, iu = np.mgrid[4:60, 4:60].reshape(2, -1)
     z = 3.0
-    verts = np.stack([(iu + 0.5 - 32) * z / f, -(iv + 0.5 - 32) * z / f, np.full(iu.shape, -z)], 1)
+    verts = np.stack([(iu + 0.5 - 32) * z / F_PX, -(iv + 0.5 - 32) * z / F_PX, np.full(iu.shape, -z)], 1)
     n = rng.normal(0, 1, verts.shape)
     n[:, 2] = np.abs(n[:, 2]) + 0.5
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    to_light = np.array([0.5, 0.4, 0.77])
-    to_light /= np.linalg.norm(to_light)
-    alb = np.where((iu < 32)[:, None], [0.6, 0.4, 0.3], [0.3, 0.2, 0.15])
+    to_light = np.asarray(to_light, float) / np.linalg.norm(to_light)
+    alb = albedo(iu)
     img = np.zeros((res, res, 3))
-    img[iv, iu] = alb * (0.4 + 1.5 * np.clip(n @ to_light, 0, None))[:, None]
+    img[iv, iu] = alb * (0.4 + sun * np.clip(n @ to_light, 0, None))[:, None]
     crop = Crop(0.0, 0.0, 1.0, img.astype(np.float32), None, np.ones((res, res), bool), np.ones((res, res), bool))
+    return verts, n, alb, crop, to_light
+
+
+def test_reestimate_light_recovers_direction():
+    """Shading a + s max(0, n . l) painted under a known light and a two-tone albedo: the re-estimate
+    from a start 25 deg off lands within 3 deg of the true direction."""
+    from mi_lego.reconstruct.photometric import reestimate_light
+
+    verts, n, alb, crop, to_light = _painted(1, [0.5, 0.4, 0.77],
+                                             lambda iu: np.where((iu < 32)[:, None], [0.6, 0.4, 0.3], [0.3, 0.2, 0.15]), 1.5)
     start = np.array([0.1, 0.2, 0.97])
     start /= np.linalg.norm(start)
     assert math.degrees(math.acos(start @ to_light)) > 20
     with torch.no_grad():  # as refine calls it
-        d = reestimate_light(verts, n, alb, crop, f, 32.0, 32.0, -start)
+        d = reestimate_light(verts, n, alb, crop, F_PX, 32.0, 32.0, -start)
     assert math.degrees(math.acos(np.clip(-d @ to_light, -1, 1))) < 3.0
 
 
@@ -125,25 +137,13 @@ def test_estimate_light_search_beats_the_linear_fit():
     in attached shadow, a two-tone albedo: the direction search lands within 4 deg of the light
     (the albedo's two tones are what keep it off); the first-order SH fit, biased by the clamp, is
     farther off."""
-    from mi_lego.reconstruct.photometric import Crop, estimate_light
+    from mi_lego.reconstruct.photometric import estimate_light
 
-    rng = np.random.default_rng(2)
-    res, f = 64, 80.0
-    iv, iu = np.mgrid[4:60, 4:60].reshape(2, -1)
-    z = 3.0
-    verts = np.stack([(iu + 0.5 - 32) * z / f, -(iv + 0.5 - 32) * z / f, np.full(iu.shape, -z)], 1)
-    n = rng.normal(0, 1.0, verts.shape)
-    n[:, 2] = np.abs(n[:, 2]) + 0.5
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    to_light = np.array([-0.1, 0.8, 0.7])
-    to_light /= np.linalg.norm(to_light)
-    alb = np.where((iu < 32)[:, None], 0.5, 0.4) * np.ones(3)
-    img = np.zeros((res, res, 3))
-    img[iv, iu] = alb * (0.4 + 2.2 * np.clip(n @ to_light, 0, None))[:, None]
-    crop = Crop(0.0, 0.0, 1.0, img.astype(np.float32), None, np.ones((res, res), bool), np.ones((res, res), bool))
+    verts, n, _, crop, to_light = _painted(2, [-0.1, 0.8, 0.7],
+                                           lambda iu: np.where((iu < 32)[:, None], 0.5, 0.4) * np.ones(3), 2.2)
     angle = lambda d: math.degrees(math.acos(np.clip(-d @ to_light, -1, 1)))  # noqa: E731  (d: travel direction)
-    searched = angle(estimate_light(verts, n, crop, f, 32.0, 32.0))
-    linear = angle(estimate_light(verts, n, crop, f, 32.0, 32.0, search=False))
+    searched = angle(estimate_light(verts, n, crop, F_PX, 32.0, 32.0))
+    linear = angle(estimate_light(verts, n, crop, F_PX, 32.0, 32.0, search=False))
     assert (n @ to_light < 0).mean() > 0.1
     assert searched < 4.0 and linear > searched + 1.5, (searched, linear)
 
