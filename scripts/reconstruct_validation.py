@@ -358,9 +358,9 @@ def markdown(rec) -> str:
           "| case | relit PSNR dB | with the true albedo | with the true mesh | landmarks % IOD | contour | inner "
           "| sun direction error deg | sun / ambient, fit (true) |",
           "|---|---|---|---|---|---|---|---|---|"]
+    lum = lambda x: float(np.mean(x))  # noqa: E731
     for r in rec["cases"]:
         if "error" not in r and "relit_true_albedo_psnr_db" in r:
-            lum = lambda x: float(np.mean(x))  # noqa: E731
             L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} | {r['relit_true_albedo_psnr_db']:.1f} | "
                      f"{r['relit_true_mesh_psnr_db']:.1f} | {r['landmark_pct_eye']:.2f} | "
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "

@@ -129,8 +129,8 @@ def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f
     least-squares fit per direction) explains the luminance best, over a sphere of directions
     (:func:`_search_light`). Else a first-order SH fit, ``lum ~ c0 + c . n``: linear, but a face's
     normals point mostly at the camera, so ``c0`` and ``c_z`` trade off and attached shadows bias it
-    (on the tuning faces, identity seed 8100: 9-15 deg from the true light with the search against
-    15-23 deg, docs/reconstruct.md)."""
+    (on the tuning faces, identity seed 8100: 9-13 deg from the true light with the search against
+    13-23 deg, docs/reconstruct.md)."""
     iu, iv, ok = _visible_in_mask(verts_cam, normals_cam, crop, f, cx, cy)
     if ok.sum() < 50:
         return np.array([0.3, -0.4, -1.0]) / np.linalg.norm([0.3, -0.4, -1.0])
@@ -147,8 +147,8 @@ def estimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f
 
 
 def _shading_fit_error(n: np.ndarray, lum: np.ndarray, L: np.ndarray) -> np.ndarray:
-    """Robust residual (D,) of the best ``a + s max(0, n . l)`` (a >= 0, s > 0; two reweighted
-    least-squares rounds) for each unit direction toward the light ``L`` (D, 3); inf where the
+    """Robust residual (D,) of the best ``a + s max(0, n . l)`` (a >= 0, s > 0; three weighted
+    least-squares rounds, the last two reweighted towards L1) for each unit direction toward the light ``L`` (D, 3); inf where the
     fit needs a < 0 or s <= 0."""
     S = np.clip(n @ L.T, 0.0, None)                                      # (N, D)
     w = np.ones_like(S)
