@@ -10,8 +10,10 @@ Benchmark (all in one process, one after the other, on the 10-view LeGO rig at t
 settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face every
 iteration):
 - ``fused``: the Renderer as shipped (backward through render_backward_fused);
-- ``stock backward``: the same Renderer with Mitsuba's own render_backward (the previous
-  default), to show what the fused adjoint buys;
+- ``fused, full silhouette``: the same, but every primary-silhouette sample shaded (the
+  previous default; ``Renderer.compact_silhouette = False``), to show what compaction buys;
+- ``stock backward``: the same Renderer with Mitsuba's own render_backward, to show what the
+  fused adjoint buys;
 - ``naive``: one ``dr.wrap``-ped ``mi.render`` per view, the scene loaded from XML for every
   view, stock Mitsuba silhouettes (what a Mitsuba tutorial would write);
 - first call of a fresh process, with a cold and with a warm Dr.Jit kernel cache (warm: the median
@@ -67,7 +69,7 @@ def timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _renderer(region, rig, res, spp, sppc, sppp, fused=True):
+def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True):
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
 
@@ -75,14 +77,16 @@ def _renderer(region, rig, res, spp, sppc, sppp, fused=True):
     r, t_init, _ = timed(lambda: Renderer(rig, m.faces, res=res, spp=spp, sppc=sppc, sppp=sppp,
                                           groups=m.vertex_groups, threads=2))
     r.fused_backward = fused
+    r.compact_silhouette = compact
     return m, r, t_init
 
 
-def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True):
+def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True):
     """(verts (1, V, 3), call(v, it) -> images) through mi_lego's Renderer."""
-    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused)
-    what = ("Renderer, fused backward (the default)" if fused
-            else "Renderer, Mitsuba's render_backward (the previous default)")
+    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact)
+    what = ("Renderer, fused backward (the default)" if fused and compact
+            else "Renderer, fused backward, every silhouette sample shaded (the previous default)" if fused
+            else "Renderer, Mitsuba's render_backward")
     return m.neutral[None].clone(), (lambda v, it: r(v, seed=it, jitter_seed=it)), what
 
 
@@ -123,8 +127,10 @@ def profile(region, rig, res, spp, sppc, sppp, iters: int = 2) -> dict:
         wall = time.perf_counter() - t
         hist = dr.kernel_history()
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-        mc = [k for k in hist if str(k["type"]).endswith("JIT") and (k.get("size") or 0) >= mc_min
-              and (k.get("operation_count") or 0) > 300]
+        # Monte Carlo kernels: wide (every sample) or, for the silhouette shading that runs
+        # over the compacted visible samples only, narrow but long
+        mc = [k for k in hist if str(k["type"]).endswith("JIT") and (k.get("operation_count") or 0) > 300
+              and ((k.get("size") or 0) >= mc_min or (k.get("operation_count") or 0) > 1000)]
         other = [k for k in hist if k not in mc]
         row = dict(r.profile)
         row.update(wall=wall, mc_kernels_s=sum(k["execution_time"] for k in mc) / 1e3,
@@ -446,7 +452,7 @@ def write_md(path: Path, data: dict) -> None:
         lines.append(f"| torch autograd, Python glue (the rest) | {rest:.3f} | {rest / pr['wall']:.0%} |")
         lines.append(f"| **iteration** | **{pr['wall']:.3f}** | |")
         lines += ["", "| kernels | count | execution s | share of the iteration |", "|---|---|---|---|",
-                  f"| Monte Carlo (render, adjoint and silhouette kernels over all samples) | {pr['mc_kernels']:.0f} | "
+                  f"| Monte Carlo (render, adjoint and silhouette kernels; silhouette shading over the visible samples) | {pr['mc_kernels']:.0f} | "
                   f"{pr['mc_kernels_s']:.3f} | {pr['mc_kernels_s'] / pr['wall']:.0%} |",
                   f"| all others (BVH-side, normals, reductions, memsets, copies) | {pr['other_kernels']:.0f} | "
                   f"{pr['other_kernels_s']:.3f} | {pr['other_kernels_s'] / pr['wall']:.0%} |",
@@ -555,6 +561,7 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, full silhouette": optimized_path(region, *settings, fused=True, compact=False),
                      "stock backward": optimized_path(region, *settings, fused=False)}
             if not a.no_naive:
                 paths["naive"] = naive_path(region, *settings)

@@ -70,7 +70,49 @@ def _film_adjoint(film, splat, grad_in, n: int, spectrum_type):
     return g
 
 
-def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int, spp: int = 0) -> None:
+def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
+    """The silhouette samples of ``ss`` (mi.SilhouetteSample3f, width n) that can contribute:
+    valid, inside ``sensor``'s frustum, and not occluded from ``sensor_center`` -- the two
+    tests ``ProjectiveDetail.eval_primary_silhouette_radiance_difference`` applies before it
+    shades, done here on every sample and once. Returns (the kept samples gathered into a
+    dense array, an independent sampler of that width seeded with ``seed``, the mask of
+    real (not padding) entries), or (None, None, None) when none is kept."""
+    import drjit as dr
+    import mitsuba as mi
+
+    it = dr.zeros(mi.Interaction3f)
+    it.p = ss.p
+    ds, _ = sensor.sample_direction(it, mi.Point2f(0), valid)
+    keep = valid & (ds.pdf != 0)
+    ss_inv = mi.SilhouetteSample3f(ss)
+    ss_inv.d = -ss_inv.d
+    ray = ss_inv.spawn_ray()
+    ray.maxt = dr.norm(sensor_center - ray.o) * (1 - mi.math.ShadowEpsilon)
+    keep &= ~scene.ray_test(ray, keep)
+    dr.eval(ss, keep)  # one kernel for the sampling and both tests
+    idx = dr.compress(keep)
+    n = dr.width(idx)
+    if n == 0:
+        return None, None, None
+    if n == 1:
+        # Dr.Jit compiles width-1 arrays as scalars, i.e. into kernels of their own (a
+        # recompile mid-training); pad with an inactive copy instead.
+        i0 = int(idx[0])
+        idx, live, n = mi.UInt32(i0, i0), mi.Bool(True, False), 2
+    else:
+        live = dr.full(mi.Bool, True, n)
+    # in memory in both cases, so that both run the same (cached) kernels
+    dr.make_opaque(idx, live)
+    ss = dr.gather(mi.SilhouetteSample3f, ss, idx)
+    sampler = sensor.sampler().clone()
+    sampler.set_sample_count(1)
+    sampler.set_samples_per_wavefront(1)
+    sampler.seed(seed & 0xFFFFFFFF, n)
+    return ss, sampler, live
+
+
+def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int, spp: int = 0,
+                          compact: bool = True) -> None:
     """Same effect as ``integrator.render_backward(scene, params, grad_in, sensor, seed, spp)``
     (gradients accumulated into the scene's AD-enabled parameters); differs only in float
     summation order. Integrators or films where :func:`fusable` does not hold go through
@@ -78,7 +120,15 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
 
     ``params``: ``mi.traverse(scene)`` (only the fallback reads it); ``grad_in``: mi.TensorXf
     (H, W, 3), d(loss)/d(image); ``seed``: the gradient pass's sampler seed; ``spp``: 0 to use
-    the integrator's ``sppc`` / ``sppp``."""
+    the integrator's ``sppc`` / ``sppp``.
+
+    ``compact``: evaluate the primary-silhouette radiance difference only for the silhouette
+    samples that lie in the view frustum and are visible from the camera (see
+    :func:`_visible_silhouette`). The others contribute exactly zero; they are 60 % of the
+    samples in a whole-face view and 97 % in a close-up, and each costs five rays. The kept
+    samples draw their shading random numbers from a sampler of their own, so the gradient
+    equals Mitsuba's in distribution, not bit for bit; ``compact=False`` reproduces
+    ``render_backward``'s random numbers."""
     import drjit as dr
     import mitsuba as mi
 
@@ -102,9 +152,26 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
             ss = integ.proj_detail.sample_primarily_visible_silhouette(
                 scene, sensor_center, sampler.next_2d(), True)
             valid = ss.is_valid() & (ss.pdf > 0)
+            if compact:
+                ss, sampler, live = _visible_silhouette(scene, sensor, sensor_center, ss, valid,
+                                                        0x9E3779B9 ^ seed)
+                if ss is None:  # no silhouette sample in view: the term is zero
+                    sppp = 0
+                else:
+                    valid = live & ss.is_valid() & (ss.pdf > 0)
+    if sppp > 0 and len(scene.silhouette_shapes()) > 0:
+        with dr.suspend_grad():
             J = integ.proj_detail.sensor_jacobian(sensor, ss)
-            dL, wavelengths = integ.proj_detail.eval_primary_silhouette_radiance_difference(
-                scene, sampler, ss, sensor, active=valid)
+            if compact:
+                # eval_primary_silhouette_radiance_difference without its visibility and
+                # frustum tests, which _visible_silhouette already applied
+                wavelengths, w_wl = sensor.sample_wavelengths(
+                    dr.zeros(mi.SurfaceInteraction3f), sampler.next_1d() if mi.is_spectral else 0, valid)
+                dL, _ = integ.sample_radiance_difference(scene, ss, 0, sampler, wavelengths, valid)
+                dL = dL * w_wl
+            else:
+                dL, wavelengths = integ.proj_detail.eval_primary_silhouette_radiance_difference(
+                    scene, sampler, ss, sensor, active=valid)
             active = valid & dr.any(dL != 0)
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.p, si.prim_index, si.uv = ss.p, ss.prim_index, ss.uv

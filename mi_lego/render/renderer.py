@@ -127,6 +127,10 @@ class Renderer:
         #: Backward through :func:`~mi_lego.render.adjoint.render_backward_fused` (no primal
         #: kernels); False: Mitsuba's own ``render_backward`` (same gradients, slower).
         self.fused_backward = True
+        #: Fused backward only: shade just the silhouette samples that are in view and visible
+        #: (same gradient in distribution, a quarter less silhouette kernel time at 224 px;
+        #: False: Mitsuba's random numbers, for exact comparisons with ``render_backward``).
+        self.compact_silhouette = True
         #: None, or a dict that accumulates wall seconds per phase (``"bvh"``, ``"normals"``,
         #: ``"cameras"``, ``"plan"``, ``"render"``, ``"backward"``, ``"interop"``); each phase
         #: ends with ``dr.sync_thread()`` so that its kernels count for it (slower: for profiles).
@@ -382,7 +386,7 @@ class Renderer:
                 with self._phase("backward"):
                     if self.fused_backward:
                         render_backward_fused(self.integrator, self.scene, self.params, g,
-                                              self.sensors[i], seed_grad)
+                                              self.sensors[i], seed_grad, compact=self.compact_silhouette)
                     else:
                         self.integrator.render_backward(self.scene, self.params, g,
                                                         sensor=self.sensors[i], seed=seed_grad, spp=0)

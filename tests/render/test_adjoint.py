@@ -13,8 +13,10 @@ from mi_lego.render.adjoint import fusable, render_backward_fused
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 
-def _grads(r: Renderer, view: int, g_img: np.ndarray, fused: bool, integrator=None):
-    """d(<g_img, image>)/d(verts) float32 (V, 3) for one view, by either backward."""
+def _grads(r: Renderer, view: int, g_img: np.ndarray, fused: bool, integrator=None, compact: bool = False,
+           seed: int = 77):
+    """d(<g_img, image>)/d(verts) float32 (V, 3) for one view, by either backward (the fused
+    one with Mitsuba's random numbers unless ``compact``)."""
     import mitsuba as mi
 
     integ = integrator or r.integrator
@@ -26,9 +28,9 @@ def _grads(r: Renderer, view: int, g_img: np.ndarray, fused: bool, integrator=No
     r.params.update()
     g = mi.TensorXf(g_img)
     if fused:
-        render_backward_fused(integ, r.scene, r.params, g, r.sensors[view], 77)
+        render_backward_fused(integ, r.scene, r.params, g, r.sensors[view], seed, compact=compact)
     else:
-        integ.render_backward(r.scene, r.params, g, sensor=r.sensors[view], seed=77, spp=0)
+        integ.render_backward(r.scene, r.params, g, sensor=r.sensors[view], seed=seed, spp=0)
     out = np.array(dr.grad(v)).reshape(-1, 3)
     dr.disable_grad(v)
     return out
@@ -107,6 +109,7 @@ def test_renderer_paths_agree(narrow_face):
     """Through the torch bridge: Renderer(fused_backward=True) == the stock backward."""
     m = narrow_face
     r = Renderer(SCENES / "lego_hierarchical.xml", m.faces, res=24, spp=2, groups=m.vertex_groups)
+    r.compact_silhouette = False  # Mitsuba's random numbers (the compacted path: tests below)
     grads = []
     for fused in (True, False):
         r.fused_backward = fused
@@ -129,3 +132,75 @@ def test_untested_mitsuba_version_falls_back(face_renderer, monkeypatch):
     monkeypatch.setattr(adjoint, "_warned", False)
     with pytest.warns(RuntimeWarning, match="render_backward"):
         assert not fusable(face_renderer.integrator)
+
+
+def _silhouette_integrator(r: Renderer):
+    import mitsuba as mi
+
+    from mi_lego.render.silhouette import patch_integrator
+
+    integ = mi.load_dict({"type": "direct_projective", "sppi": 0, "sppc": 0, "sppp": 4})
+    patch_integrator(integ, r.mesh, r.faces)
+    return integ
+
+
+def test_compacted_silhouette_is_exact_when_shading_is_deterministic(face_renderer):
+    """With the ambient light off, a silhouette sample's radiance difference does not depend on
+    random numbers (one directional light), so dropping the samples that are out of view or
+    occluded must leave the gradient unchanged, up to float summation order."""
+    r = face_renderer
+    integ = _silhouette_integrator(r)
+    key = next(k for k in r.params.keys() if k.startswith("ambient.") and "radiance" in k)
+    saved = type(r.params[key])(r.params[key])
+    r.params[key] = type(saved)(0.0)
+    r.params.update()
+    try:
+        rng = np.random.default_rng(2)
+        for view in (0, 7):
+            g = rng.standard_normal((32, 32, 3)).astype(np.float32)
+            want = _grads(r, view, g, fused=True, integrator=integ, compact=False)
+            got = _grads(r, view, g, fused=True, integrator=integ, compact=True)
+            scale = np.abs(want).max()
+            assert scale > 0, view
+            assert np.abs(got - want).max() <= 1e-5 * scale, (view, np.abs(got - want).max(), scale)
+    finally:
+        r.params[key] = saved
+        r.params.update()
+
+
+def test_compacted_silhouette_has_mitsubas_mean(face_renderer):
+    """With the ambient light on, the compacted silhouette term draws other random numbers:
+    over 10 seeds its mean gradient agrees with Mitsuba's render_backward's within their
+    standard errors (2.5 sigma of the norm of the difference), in a wide view and a close-up."""
+    r = face_renderer
+    integ = _silhouette_integrator(r)
+    g = np.random.default_rng(3).standard_normal((32, 32, 3)).astype(np.float32)
+    n = 10
+    for view in (0, 7):
+        A = np.stack([_grads(r, view, g, fused=False, integrator=integ, seed=s) for s in range(n)])
+        B = np.stack([_grads(r, view, g, fused=True, integrator=integ, compact=True, seed=s) for s in range(n)])
+        var = (((A - A.mean(0)) ** 2).sum() + ((B - B.mean(0)) ** 2).sum()) / (n - 1)
+        sigma = np.sqrt(var / n)  # expected norm of the difference of the two means
+        diff = np.linalg.norm(A.mean(0) - B.mean(0))
+        assert sigma < 0.5 * np.linalg.norm(A.mean(0)), "too noisy to tell"  # the check has power
+        assert diff <= 2.5 * sigma, (view, diff, sigma)
+
+
+def test_compacted_silhouette_shades_fewer_samples(face_renderer):
+    """The silhouette shading kernel runs over the kept samples only: narrower than the
+    res^2 * sppp wavefront, in a close-up much narrower."""
+    r = face_renderer
+    integ = _silhouette_integrator(r)
+    g = np.ones((32, 32, 3), np.float32)
+    n_samples = 32 * 32 * 4
+    _grads(r, 7, g, fused=True, integrator=integ, compact=True)  # warm-up
+    dr.kernel_history()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        _grads(r, 7, g, fused=True, integrator=integ, compact=True)
+        hist = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    big = [k for k in hist if str(k["type"]).endswith("JIT") and k["operation_count"] > 1000]
+    assert big and all(k["size"] < 0.5 * n_samples for k in big), [(k["size"], k["operation_count"]) for k in big]
+

@@ -67,6 +67,7 @@ def test_bridge_matches_plain_mitsuba_ad(narrow_face):
     last mesh written to the scene)."""
     m = narrow_face
     r = Renderer(SCENES / "lego_hierarchical.xml", m.faces, res=24, spp=4, groups=m.vertex_groups)
+    r.compact_silhouette = False  # Mitsuba's random numbers; the compacted term: test_adjoint.py
     vs = torch.stack([m.neutral, m.neutral * 1.03 + torch.tensor([0.01, 0.0, 0.0])])
     W = torch.rand(2, 10, 24, 24, 3, generator=torch.Generator().manual_seed(1))
     W[:, :8] = 0  # only two views carry loss (also exercises skipping zero-gradient views)
