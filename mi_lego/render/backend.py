@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from .errors import RenderError
 
 #: The default variant: CPU, differentiable, RGB (``$MI_LEGO_VARIANT`` overrides it, e.g.
@@ -59,18 +61,42 @@ def gpu_available() -> bool:
         return False
 
 
+#: numpy dtype of the Dr.Jit array types :func:`owned` is used with (by class name)
+_NUMPY_DTYPES = {"Float": "float32", "Float32": "float32", "Float64": "float64", "UInt32": "uint32",
+                 "UInt": "uint32", "Int32": "int32", "Int": "int32"}
+#: Dr.Jit emits aligned vector loads for mapped memory on this boundary, unaligned ones otherwise
+_ALIGN = 64
+
+
+def _aligned(values, dtype) -> np.ndarray:
+    """``values`` as a C-contiguous numpy array of ``dtype`` whose data start on a
+    :data:`_ALIGN`-byte boundary (copied only when they do not)."""
+    a = np.ascontiguousarray(values, dtype=dtype)
+    if a.ctypes.data % _ALIGN == 0:
+        return a
+    raw = np.empty(a.nbytes + _ALIGN, dtype=np.uint8)
+    start = -raw.ctypes.data % _ALIGN
+    out = raw[start:start + a.nbytes].view(a.dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
 def owned(array_type, values):
     """``values`` (numpy / sequence) as a Dr.Jit array of ``array_type`` in memory that Dr.Jit
     allocated itself (evaluated).
 
     Constructing a Dr.Jit array from numpy *maps* numpy's buffer, and kernels reading mapped
-    memory are specialised on its alignment (``align 32`` vs ``align 1`` loads), which varies
-    from one allocation to the next: the same kernel then hashes differently in another
-    process (a kernel-cache miss in every new process) or after a re-allocation (a recompile
-    in the middle of a training run). A gather into a fresh buffer fixes the alignment."""
+    memory are specialised on its alignment (aligned vector loads when the buffer starts on a
+    64-byte boundary, unaligned ones otherwise), which varies from one allocation to the next:
+    the same kernel then hashes differently in another process (a kernel-cache miss in every
+    new process) or after a re-allocation (a kernel compiled or loaded in the middle of a
+    training run, at an iteration that depends on the allocator). So the values are first put
+    on a 64-byte boundary, then gathered into a fresh Dr.Jit buffer, whose copy kernel is
+    always the same one."""
     import drjit as dr
 
-    mapped = array_type(values)
+    dtype = _NUMPY_DTYPES.get(array_type.__name__)
+    mapped = array_type(_aligned(values, dtype)) if dtype is not None else array_type(values)
     # ``mapped + opaque 0`` runs a kernel into a new buffer; a literal 0 or a gather with
     # arange indices would be simplified back to ``mapped``. (x + 0 keeps every value; only
     # a float -0.0 becomes +0.0.)
