@@ -139,6 +139,10 @@ def laplacian_and_mass(verts, faces=None, mollify_factor: float = 1e-5) -> tuple
     return L, mass
 
 
+#: eigenpairs :func:`eigenbasis` computes beyond the ``k`` it returns (see there)
+EIG_PAD = 4
+
+
 def eigenbasis(L: sp.spmatrix, mass: np.ndarray, k: int, eps: float = 1e-8, max_retries: int = 4
                ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest ``k`` eigenpairs of ``L phi = lambda M phi``: ``evals`` (k,) >= 0, ``evecs`` (V, k).
@@ -147,6 +151,12 @@ def eigenbasis(L: sp.spmatrix, mass: np.ndarray, k: int, eps: float = 1e-8, max_
     fast as the generalised form here) by ARPACK in shift-invert mode around ``-eps``; on
     failure the shift grows 10x per retry (the reference's safeguard). Small problems
     (V <= 600 or k >= V - 1) use a dense solver. ``evecs = M^-1/2 y`` are M-orthonormal.
+
+    ARPACK gets a fixed start vector (its default one comes from a generator whose state
+    depends on every earlier ARPACK call in the process, so results depended on what ran
+    before) and computes :data:`EIG_PAD` pairs beyond ``k``: a degenerate eigenvalue at the
+    edge of the window (a sphere's 5-fold second band with k = 9) once came back with one
+    member replaced by the next band's value.
     """
     import scipy.linalg as sla_dense
     import scipy.sparse.linalg as sla
@@ -162,9 +172,11 @@ def eigenbasis(L: sp.spmatrix, mass: np.ndarray, k: int, eps: float = 1e-8, max_
         evals, y = sla_dense.eigh(A.toarray(), subset_by_index=[0, k - 1])
     else:
         shift, last = eps, None
+        k_solve = min(k + EIG_PAD, V - 2)
+        v0 = np.random.default_rng(0).uniform(-1.0, 1.0, V)
         for attempt in range(max_retries + 1):
             try:
-                evals, y = sla.eigsh(A, k=k, sigma=-shift, which="LM")
+                evals, y = sla.eigsh(A, k=k_solve, sigma=-shift, which="LM", v0=v0)
                 if not (np.isfinite(evals).all() and np.isfinite(y).all()):
                     raise ArithmeticError("non-finite eigenpairs")
                 break
@@ -174,7 +186,7 @@ def eigenbasis(L: sp.spmatrix, mass: np.ndarray, k: int, eps: float = 1e-8, max_
         else:
             raise OperatorError(f"eigensolve failed after {max_retries + 1} tries "
                                 f"(last shift {shift / 10:g}): {type(last).__name__}: {last}")
-    order = np.argsort(evals)
+    order = np.argsort(evals)[:k]
     evals, y = np.clip(evals[order], 0.0, None), y[:, order]
     evecs = y * s[:, None]
     if not (np.isfinite(evals).all() and np.isfinite(evecs).all()):

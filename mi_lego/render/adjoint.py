@@ -14,7 +14,8 @@ is obtained by splatting a zero-valued, gradient-enabled stand-in through the ve
 block / develop code -- cheap, and exact for any reconstruction filter -- and is then set
 as the gradient of each sample's (still unevaluated) value before one traversal. Sample
 positions, masks and random numbers are those of ``render_backward``, drawn in the same
-order from the same seeds.
+order from the same seeds -- except that by default (``compact=True``) the primary-silhouette
+term shades only its visible samples, with random numbers of their own (same distribution).
 """
 
 from __future__ import annotations
@@ -115,8 +116,8 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
                           compact: bool = True) -> None:
     """Same effect as ``integrator.render_backward(scene, params, grad_in, sensor, seed, spp)``
     (gradients accumulated into the scene's AD-enabled parameters); differs only in float
-    summation order. Integrators or films where :func:`fusable` does not hold go through
-    ``render_backward`` itself.
+    summation order (with ``compact=False``; see below). Integrators or films where
+    :func:`fusable` does not hold go through ``render_backward`` itself.
 
     ``params``: ``mi.traverse(scene)`` (only the fallback reads it); ``grad_in``: mi.TensorXf
     (H, W, 3), d(loss)/d(image); ``seed``: the gradient pass's sampler seed; ``spp``: 0 to use

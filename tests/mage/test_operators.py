@@ -147,3 +147,20 @@ def test_cache_hit_returns_identical_arrays(tmp_path, monkeypatch):
     files[0].write_bytes(b"garbage")
     c = O.get_operators(v, f, k_eig=8, cache_dir=tmp_path)
     assert np.array_equal(a.evecs, c.evecs)
+
+
+def test_eigenbasis_does_not_depend_on_earlier_arpack_calls():
+    """ARPACK's default start vector comes from a generator that every ARPACK call advances;
+    eigenbasis passes its own, so the same mesh gives bit-identical eigenpairs whatever ran
+    before (above the dense-solver size)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    v, f = sphere(4)
+    assert len(v) > 600  # the ARPACK path, not the dense one
+    a = O.compute_operators(v, f, k_eig=12)
+    m = sp.random(800, 800, density=0.01, random_state=6)
+    sla.eigsh((m + m.T + sp.eye(800) * 5).tocsc(), k=6, v0=None)  # advance ARPACK's generator
+    b = O.compute_operators(v, f, k_eig=12)
+    np.testing.assert_array_equal(a.evals, b.evals)
+    np.testing.assert_array_equal(a.evecs, b.evecs)
