@@ -91,7 +91,7 @@ def owned(array_type, values):
     the same kernel then hashes differently in another process (a kernel-cache miss in every
     new process) or after a re-allocation (a kernel compiled or loaded in the middle of a
     training run, at an iteration that depends on the allocator). So the values are first put
-    on a 64-byte boundary, then gathered into a fresh Dr.Jit buffer, whose copy kernel is
+    on a 64-byte boundary, then copied into a fresh Dr.Jit buffer by a kernel that is
     always the same one."""
     import drjit as dr
 
