@@ -144,7 +144,8 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
     sppp = integ.override_spp(integ.sppp, spp, sampler_spp)
 
     # -- primarily visible silhouettes (PSIntegrator.render_primarily_visible_silhouette) --
-    if sppp > 0 and len(scene.silhouette_shapes()) > 0:
+    silhouette = sppp > 0 and len(scene.silhouette_shapes()) > 0
+    if silhouette:
         with dr.suspend_grad():
             integ.proj_detail.init_primarily_visible_silhouette(scene, sensor)
         sampler, spp_p = integ.prepare(sensor, 0xffffffff ^ seed, sppp, [])
@@ -156,11 +157,10 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
             if compact:
                 ss, sampler, live = _visible_silhouette(scene, sensor, sensor_center, ss, valid,
                                                         0x9E3779B9 ^ seed)
-                if ss is None:  # no silhouette sample in view: the term is zero
-                    sppp = 0
-                else:
+                silhouette = ss is not None  # none in view: the term is zero
+                if silhouette:
                     valid = live & ss.is_valid() & (ss.pdf > 0)
-    if sppp > 0 and len(scene.silhouette_shapes()) > 0:
+    if silhouette:
         with dr.suspend_grad():
             J = integ.proj_detail.sensor_jacobian(sensor, ss)
             if compact:
