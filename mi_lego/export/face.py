@@ -89,10 +89,17 @@ def resolve_template(tmpl, style, model) -> tuple[torch.Tensor, torch.Tensor, st
     return pts, faces, "head" if same else None
 
 
+def _require_target_file(target) -> None:
+    """One MeshError, with the identity:SEED alternative, when a mesh target is not a file."""
+    from ..mesh import MeshError
+
+    if not Path(str(target)).is_file():
+        raise MeshError(f"target {target}: no such mesh file (or give identity:SEED)")
+
+
 def target_identity(target: str, model, encode: str = "auto", mage=None) -> tuple[torch.Tensor, str]:
     """``identity:N`` (sampled, sigma 0.8, as ``mi-lego animate``) or a mesh file (encoded as
     ``mi-lego stylize`` does). Returns ``(identity (1, n_id), how)``."""
-    from ..mesh import MeshError
     from ..lego.fit import fit_coefficients
 
     target = str(target)
@@ -102,8 +109,7 @@ def target_identity(target: str, model, encode: str = "auto", mage=None) -> tupl
         except ValueError:
             raise ExportError(f"target {target!r}: expected identity:SEED (an integer)") from None
         return model.sample_identity(1, seed, 0.8), "sampled"
-    if not Path(target).is_file():
-        raise MeshError(f"target {target}: no such mesh file (or give identity:SEED)")
+    _require_target_file(target)
     r = fit_coefficients(target, model, method=encode, mage=mage)
     return r.identity, f"{r.method} (RMS {r.rms:.5f})"
 
@@ -279,10 +285,7 @@ def export_face(out: str | os.PathLike, style=None, target: str = "identity:0", 
     if identity is None and detail and not str(target).startswith("identity:") and len(faces):
         from ..lego.stylize import surface_offset
 
-        if not Path(str(target)).is_file():
-            from ..mesh import MeshError
-
-            raise MeshError(f"target {target}: no such mesh file (or give identity:SEED)")
+        _require_target_file(target)
         so = surface_offset(str(target), st, tmpl, model, encode, mage)
         identity, offset = so["fit"].identity, so["offset"]
         how, coverage = f"{so['fit'].method} (RMS {so['fit'].rms:.5f})", so["detail"].coverage
