@@ -193,8 +193,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(REPO / "results" / "reconstruct_validation"))
-    ap.add_argument("--iters", type=int, default=60)
-    ap.add_argument("--iters-multi", type=int, default=40)
+    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 60; 90 with --light-first)")
+    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default 40; 60 with --light-first)")
+    ap.add_argument("--light-first", action="store_true", help="the light-first schedule (photometric.LIGHT_FIRST)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--no-offsets", action="store_true", help="no learned dlib -> ICT landmark correction")
     ap.add_argument("--photo-cache", default="", help="folder to keep / reuse the rendered photos")
@@ -203,6 +204,10 @@ def main() -> int:
                          "set, use other seeds to tune")
     ap.add_argument("--refine-kw", default="{}", help="JSON keyword arguments for photometric.refine (tuning)")
     args = ap.parse_args()
+    if args.iters is None:
+        args.iters = 90 if args.light_first else 60
+    if args.iters_multi is None:
+        args.iters_multi = 60 if args.light_first else 40
     t_all = time.perf_counter()
     model = FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
@@ -229,7 +234,7 @@ def main() -> int:
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", 160), progress=False, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, same_camera=c.get("same", False),
-                              same_expression=c.get("same", False))
+                              same_expression=c.get("same", False), light_first=args.light_first)
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
             rows.append(row)
@@ -299,7 +304,8 @@ def main() -> int:
            "settings": {"iters": args.iters, "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
-                        "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache)}}
+                        "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
+                        "light_first": bool(args.light_first)}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
     if figs:
@@ -338,7 +344,8 @@ def markdown(rec) -> str:
          "Written by `scripts/reconstruct_validation.py`; method and definitions in its docstring and in "
          "docs/reconstruct.md. Photos: " + rec["settings"]["photo"] + f"; iterations {rec['settings']['iters']} "
          f"(1 view) / {rec['settings']['iters_multi']} (3 views); learned dlib -> ICT landmark correction "
-         f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; total run {rec['time_s']:.0f} s on "
+         f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
+         f"{'on (`--light-first`)' if rec['settings'].get('light_first') else 'off'}; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",
          "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "
          "| relit PSNR dB (gain) | SSIM | landmarks % IOD | dlib vs truth % | f fit / true px | time s |",

@@ -13,7 +13,10 @@ def register(sub) -> None:
     p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
                    help="refuse faces with fewer pixels between the eye centres")
     p.add_argument("--res", type=int, default=160, help="render / crop size of the photometric fit (pixels)")
-    p.add_argument("--iters", type=int, default=60, help="photometric iterations")
+    p.add_argument("--iters", type=int, help="photometric iterations (default 60; 90 with --light-first)")
+    p.add_argument("--light-first", action="store_true",
+                   help="fit the light against a smooth albedo first (better light on synthetic faces, "
+                        "slower; docs/reconstruct.md)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",
@@ -30,14 +33,14 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..reconstruct import reconstruct
 
-    if args.res < 32 or args.iters < 0 or args.lm_iters < 1 or args.spp < 1:
+    if args.res < 32 or (args.iters is not None and args.iters < 0) or args.lm_iters < 1 or args.spp < 1:
         from . import CLIError
 
         raise CLIError("--res must be >= 32, --iters >= 0, --lm-iters >= 1, --spp >= 1")
     r = reconstruct(args.photos, args.out, face=args.face, min_eye_px=args.min_eye_px, res=args.res,
                     iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet,
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
-                    same_expression=args.same_expression)
+                    same_expression=args.same_expression, light_first=args.light_first)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

@@ -3,14 +3,20 @@ albedo texture and constant + directional lighting, fitted to the photo(s) on th
 
 The face-model mesh is rendered in camera space by :class:`mi_lego.reconstruct.scene.PhotoScene`
 (``direct_projective``: the gradients include visibility / silhouette terms). The focal length
-comes from the landmark fit and stays fixed here; the light's direction is estimated once per
-photo by a linear first-order spherical-harmonic fit (photo intensity vs. vertex normals) and
-its colour / strength and the ambient term are optimised (``relight_at``: re-estimate the direction
-once mid-way against the current albedo; off by default). The landmark term can use the learned
-dlib -> ICT offsets (:mod:`.landmark_offsets`). Regularisers: Gaussian identity prior,
-L1 expression prior, the landmark term of the initial fit, albedo smoothness (squared texel
-differences), left-right albedo symmetry (ICT's face UV tile is mirror-symmetric in u) and a
-pull of the texture toward its mean colour where the photo does not constrain it.
+comes from the landmark fit and stays fixed here. The light's direction is found per photo by a
+search over directions of the best shading fit ``a + s max(0, n . l)`` (:func:`estimate_light`).
+The light's colour / strength and the ambient term are optimised by gradient. The light-first
+schedule (:data:`LIGHT_FIRST`, opt-in) adds a warm-up: for the first ``warm_frac`` of the
+iterations the albedo's smoothness weight is ``warm_smooth`` times larger, so the light, not a
+texture that bakes the shading in, explains the photo's shading first; and, at ``dir_search_at``
+of the iterations, a pattern search of the direction on the rendered photo loss
+(:func:`search_direction`: cast shadows and ambient occlusion included). ``relight_at``
+re-estimates the direction once mid-way by a non-linear shading fit against the current albedo
+(off by default). The landmark term can use the learned dlib -> ICT offsets (:mod:`.landmark_offsets`).
+Regularisers: Gaussian identity prior, L1 expression prior, the landmark term of the initial fit,
+albedo smoothness (squared texel differences), left-right albedo symmetry (ICT's face UV tile is
+mirror-symmetric in u) and a pull of the texture toward its mean colour where the photo does not
+constrain it.
 """
 
 from __future__ import annotations
@@ -25,6 +31,15 @@ from .landmark_fit import Camera, LandmarkFit, landmark_weights, project, to_cam
 
 #: Albedo texture (H, W): ICT's two UDIM tiles side by side (u in [0, 2] -> [0, 1]).
 TEX_SHAPE = (128, 256)
+#: :func:`refine` settings of the light-first schedule (``mi-lego reconstruct --light-first``): the
+#: first third of the iterations fits the light against a heavily smoothed albedo at a 4x larger
+#: step, then the texture's optimiser restarts and the light direction is refined on the rendered
+#: loss halfway. Validation faces: light closer to the truth, vertex error 0.54 -> 0.51 %, relit PSNR
+#: 26.5 -> 26.7 dB (27.4 -> 28.1 after one global gain); astronaut ID[dlib] 0.590 -> 0.620, 1.5x the
+#: time: so it is not the default (docs/reconstruct.md).
+LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
+#: Photometric iterations of the light-first schedule when none are given (a third of them warm up).
+LIGHT_FIRST_ITERS = 90
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -216,6 +231,34 @@ def reestimate_light(verts_cam: np.ndarray, normals_cam: np.ndarray, albedo_v: n
     return -out
 
 
+def _ring(d: np.ndarray, angle_deg: float, count: int = 6) -> np.ndarray:
+    """``count`` unit directions (count, 3) ``angle_deg`` from unit ``d`` (3,), evenly around it."""
+    a = np.cross(d, [0.0, 1.0, 0.0] if abs(d[1]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(d, a)
+    t = np.radians(angle_deg)
+    phi = 2 * np.pi * np.arange(count) / count
+    return np.cos(t) * d + np.sin(t) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
+
+
+def search_direction(loss, d0: np.ndarray, step_deg: float = 8.0, rounds: int = 4) -> tuple[np.ndarray, float]:
+    """Pattern search of a light travel direction (3,) unit: from ``d0``, try 6 directions
+    ``step_deg`` around the best so far, move to the best improvement or halve the step; ``loss``
+    maps a direction to a float (here: the rendered photo loss, cast shadows and ambient occlusion
+    included, which the shading fit of :func:`estimate_light` leaves out). Returns (direction, loss)."""
+    best = np.asarray(d0, np.float64) / np.linalg.norm(d0)
+    f_best, step = loss(best), step_deg
+    for _ in range(rounds):
+        cands = _ring(best, step)
+        fs = [loss(c) for c in cands]
+        i = int(np.argmin(fs))
+        if fs[i] < f_best:
+            best, f_best = cands[i], fs[i]
+        else:
+            step /= 2
+    return best, f_best
+
+
 @dataclass
 class PhotoFit:
     identity: np.ndarray
@@ -234,14 +277,25 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            iters: int = 60, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
            w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
-           share_expression: bool = False, light_search: bool = True, progress=None, seed: int = 0) -> PhotoFit:
+           share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
+           sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
+           dir_search_at: float = 0.0, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
     against the current albedo (:func:`reestimate_light`); 0: keep the first estimate.
     ``share_expression``: one expression for every photo (photo 1's initial one), as for a face that
     holds still while the photos are taken. ``light_search``: the initial light direction by a search
-    over directions (default) or by the first-order SH fit (:func:`estimate_light`)."""
+    over directions (default) or by the first-order SH fit (:func:`estimate_light`).
+    Lighting: ``ambient0`` / ``sun0`` start the ambient and directional strengths (the ambient start
+    sets the albedo / light scale, which a photo does not determine), ``lr_light`` their Adam step;
+    ``warm_frac`` / ``warm_smooth``: the first fraction of the iterations with the albedo smoothness
+    weight multiplied (the light settles before the texture can take up the shading), after which
+    the texture's Adam state is reset and the light's step becomes ``lr_light_after`` (None: unchanged);
+    ``dir_search_at`` in (0, 1): at that fraction, refine each light direction by
+    :func:`search_direction` on the rendered loss (0: never). :data:`LIGHT_FIRST` switches the last
+    three on (``mi-lego reconstruct --light-first``); measured on the tuning and validation faces
+    and the astronaut in docs/reconstruct.md."""
     from .scene import PhotoScene
 
     P = len(crops)
@@ -275,8 +329,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     # initial albedo: the mean skin colour of the photos under a unit-ish shading guess
     albedo0 = np.clip(mean_col / 0.9, 0.02, 0.98)
     tex = torch.tensor(np.broadcast_to(albedo0, TEX_SHAPE + (3,)).copy(), dtype=torch.float32, requires_grad=True)
-    amb = torch.full((P, 3), 0.45, requires_grad=True)
-    sun = torch.full((P, 3), 1.6, requires_grad=True)
+    amb = torch.full((P, 3), float(ambient0), requires_grad=True)
+    sun = torch.full((P, 3), float(sun0), requires_grad=True)
 
     targets = [torch.from_numpy(c.image) for c in crops]
     gam = [((t.clamp_min(0) + 1e-3) ** (1 / 2.2)) for t in targets]
@@ -290,7 +344,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         """Photo ``p``'s (offset) landmark points (68, 3) in camera space, from model-frame ``v`` (V, 3)."""
         return to_camera(v[model.landmarks] + d_lm, rvec[p], tvec[p])
 
-    groups = [{"params": [tex], "lr": lr_tex}, {"params": [amb, sun], "lr": 0.02},
+    groups = [{"params": [tex], "lr": lr_tex}, {"params": [amb, sun], "lr": lr_light},
               {"params": [rvec], "lr": 0.002}, {"params": [tvec], "lr": 0.004}]
     if fit_shape:
         groups.append({"params": [ident], "lr": 0.02})
@@ -311,7 +365,29 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     sun_dirs[p] = reestimate_light(vc[src].numpy(), n[src].numpy(), alb_v, crops[p], *cam_info[p],
                                                    sun_dirs[p])
                     scenes[p].set_sun(sun_dirs[p])
+        if dir_search_at > 0 and it == int(dir_search_at * iters):
+            with torch.no_grad():
+                v_now = model(ident[None], expr).expand(P, -1, -1)
+                for p in range(P):
+                    vc = to_camera(v_now[p], rvec[p], tvec[p])
+                    n = vertex_normals(vc, faces_t)
+
+                    def photo_loss(d, p=p, vc=vc, n=n):
+                        scenes[p].set_sun(d)
+                        img = torch.from_numpy(scenes[p].render_np(vc[src], n[src], tex.clamp(0.0, 1.0),
+                                                                   amb[p].clamp_min(0), sun[p].clamp_min(0), seed=5))
+                        r = ((img.clamp_min(0) + 1e-3) ** (1 / 2.2) - gam[p]) * masks[p]
+                        return float(torch.sqrt(r * r + 1e-4).sum() / masks[p].sum().clamp_min(1))
+
+                    sun_dirs[p], _ = search_direction(photo_loss, sun_dirs[p])
+                    scenes[p].set_sun(sun_dirs[p])
         opt.zero_grad()
+        warm = it < warm_frac * iters
+        opt.param_groups[1]["lr"] = lr_light if warm or lr_light_after is None else lr_light_after
+        if it == math.ceil(warm_frac * iters) and it > 0:
+            # the texture's Adam moments were shaped by the heavy smoothness: without this reset the
+            # albedo stays too smooth (astronaut photo PSNR 26.7 against 31.0 dB, docs/reconstruct.md)
+            opt.state.pop(tex, None)
         verts = model(ident[None], expr).expand(P, -1, -1)  # (P, V, 3)
         total = 0.0
         for p in range(P):
@@ -330,7 +406,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         dx = tex[:, 1:] - tex[:, :-1]
         dy = tex[1:] - tex[:-1]
         face_tile = tex[:, :W2]
-        reg = (w_smooth * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
+        ws = w_smooth * (warm_smooth if warm else 1.0)  # light first, against a smooth albedo
+        reg = (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
                + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
         if fit_shape:
             reg = reg + w_id * (ident ** 2).mean() + w_exp * expr.abs().mean()

@@ -44,16 +44,18 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
 
 
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
-                res: int = 160, iters: int = 60, lm_iters: int = 300, spp: int = 8, seed: int = 0,
+                res: int = 160, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
-                same_camera: bool = False, same_expression: bool = False) -> dict:
+                same_camera: bool = False, same_expression: bool = False, light_first: bool = False) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
     arguments of :func:`.photometric.refine` (regulariser weights, learning rates).
     Several photos: ``same_camera`` fits one focal length for all of them (one camera, one zoom;
     the photos must have one size), ``same_expression`` one expression (a face held still while it
-    is photographed from several sides); by default each photo has its own of both."""
+    is photographed from several sides); by default each photo has its own of both.
+    ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`; ``refine_kw`` still
+    overrides it). ``iters``: photometric iterations (default 60; 90 with ``light_first``)."""
     import torch
     from tqdm import tqdm
 
@@ -61,8 +63,11 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     from ..face import FaceModel
     from .landmark_fit import fit_landmarks
     from .landmark_offsets import landmark_offsets
-    from .photometric import make_crop, refine
+    from .photometric import LIGHT_FIRST, LIGHT_FIRST_ITERS, make_crop, refine
 
+    if iters is None:
+        iters = LIGHT_FIRST_ITERS if light_first else 60
+    refine_kw = {**(LIGHT_FIRST if light_first else {}), **(refine_kw or {})}
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0
@@ -122,7 +127,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
                      "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
-                     "same_expression": bool(same_expression)},
+                     "same_expression": bool(same_expression), "light_first": bool(light_first)},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph,
                       "total": time.perf_counter() - t0},
         "licence": LICENCE_NOTE,

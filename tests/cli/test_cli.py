@@ -13,8 +13,9 @@ from mi_lego.cli import build_parser, main
 from mi_lego.mesh import load_mesh
 
 #: Every command path with its flags and positionals (recorded before the package redesign of
-#: issue 21, plus ``finetune --force`` and ``--no-detail`` on stylize / animate / export since): the CLI is a contract,
-#: so a command or flag that disappears, or a new one not recorded here, fails this test.
+#: issue 21, plus ``finetune --force``, ``--no-detail`` on stylize / animate / export and
+#: ``reconstruct --light-first`` since): the CLI is a contract, so a command or flag that
+#: disappears, or a new one not recorded here, fails this test.
 SURFACE = Path(__file__).with_name("cli_surface.json")
 
 

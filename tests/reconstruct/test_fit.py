@@ -190,3 +190,63 @@ def test_refine_shares_one_expression_across_views(setup):
     assert shared.expression.shape == (2, m.n_expression) and np.isfinite(shared.history).all()
     apart = refine(m, s, crops, lms, init, res=40, iters=3, spp=1)
     assert np.abs(apart.expression[0] - apart.expression[1]).max() > 0
+
+
+def test_search_direction_recovers_light_from_render(setup):
+    """A face rendered under a known light (cast shadows, ambient occlusion): the pattern search on
+    the rendered photo loss, started 15 deg off, ends within 4 deg of the light, at a lower loss."""
+    from mi_lego.reconstruct.photometric import search_direction, vertex_normals
+    from mi_lego.reconstruct.scene import PhotoScene
+
+    m, s = setup
+    uv = s.uv.copy()
+    uv[:, 0] /= 2
+    uv[:, 1] = 1 - uv[:, 1]
+    src = torch.as_tensor(s.source)
+    sc = PhotoScene(s.faces, uv, res=48, fov_x=22.0, spp=4)
+    v = to_camera(m.neutral, torch.zeros(3), torch.tensor([0.0, 0.0, -3.0]))
+    n = vertex_normals(v, m.faces)
+    tex = torch.full((128, 256, 3), 0.5)
+    amb, sun = torch.full((3,), 0.4), torch.full((3,), 2.0)
+    truth = np.array([0.3, -0.7, -0.65])
+    truth /= np.linalg.norm(truth)
+    sc.set_sun(truth)
+    target = sc.render_np(v[src], n[src], tex, amb, sun, seed=1, spp=16)
+
+    def loss(d):
+        sc.set_sun(d)
+        return float(np.abs(sc.render_np(v[src], n[src], tex, amb, sun, seed=5) - target).mean())
+
+    axis = np.cross(truth, [1.0, 0.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    t = math.radians(15.0)
+    start = math.cos(t) * truth + math.sin(t) * axis
+    best, f_best = search_direction(loss, start)
+    assert f_best < loss(start)
+    assert math.degrees(math.acos(np.clip(best @ truth, -1, 1))) < 4.0
+
+
+def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
+    """One synthetic photo lit steeply from above (sun 2.2, ambient 0.4): the light-first schedule
+    (``photometric.LIGHT_FIRST``) ends with the sun's strength and direction closer to the truth
+    than the default schedule with the same number of steps (tiny renders, true landmarks)."""
+    from mi_lego.reconstruct.photometric import LIGHT_FIRST, make_crop, refine
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    ident = m.sample_identity(1, 8003)[0].numpy()
+    alb = procedural_albedo(m, s, 4)
+    sun_dir = np.array([0.1, -0.8, -0.7])
+    shot = render_photo({}, m, s, alb, ident, np.zeros(m.n_expression, np.float32), size=256, spp=8, seed=0,
+                        sun_dir=tuple(sun_dir), sun=2.2, ambient=0.4)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(256, 256)], iters=80)
+    crop = make_crop(shot.rgb, lm, 64)[0]
+    fits = {name: refine(m, s, [crop], [lm], init, res=64, iters=24, spp=2, **kw)
+            for name, kw in (("default", {}), ("light_first", LIGHT_FIRST))}
+    err = {k: abs(float(f.sun[0].mean()) - 2.2) for k, f in fits.items()}
+    ang = {k: math.degrees(math.acos(np.clip(f.sun_dir_cam[0] @ sun_dir / np.linalg.norm(sun_dir), -1, 1)))
+           for k, f in fits.items()}
+    assert err["light_first"] < err["default"], (err, ang)
+    assert ang["light_first"] <= ang["default"] + 0.5, (err, ang)
+    assert all(np.isfinite(f.history).all() for f in fits.values())
