@@ -316,12 +316,16 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     rvec = torch.tensor(np.stack([c.rvec for c in init.cameras]), dtype=torch.float32, requires_grad=True)
     tvec = torch.tensor(np.stack([c.t for c in init.cameras]), dtype=torch.float32, requires_grad=True)
 
+    def posed(v: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Photo ``p``'s camera-space positions and vertex normals (V, 3) of model-frame ``v`` (V, 3)."""
+        vc = to_camera(v, rvec[p], tvec[p])
+        return vc, vertex_normals(vc, faces_t)
+
     with torch.no_grad():
         v0 = model(ident[None], expr).expand(P, -1, -1)
         sun_dirs, base = [], []
         for p in range(P):
-            vc = to_camera(v0[p], rvec[p], tvec[p])
-            n = vertex_normals(vc, faces_t)
+            vc, n = posed(v0[p], p)
             sun_dirs.append(estimate_light(vc.numpy(), n.numpy(), crops[p], *cam_info[p], search=light_search))
             base.append(crops[p].image[crops[p].mask].mean(0))
             scenes[p].set_sun(sun_dirs[p])
@@ -335,6 +339,12 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     targets = [torch.from_numpy(c.image) for c in crops]
     gam = [((t.clamp_min(0) + 1e-3) ** (1 / 2.2)) for t in targets]
     masks = [torch.from_numpy(c.mask.astype(np.float32))[..., None] for c in crops]
+
+    def photo_term(img: torch.Tensor, p: int) -> torch.Tensor:
+        """Robust error of render ``img`` float (res, res, 3) linear against photo ``p``: gamma space, face mask."""
+        r = ((img.clamp_min(0) + 1e-3) ** (1 / 2.2) - gam[p]) * masks[p]
+        return torch.sqrt(r * r + 1e-4).sum() / masks[p].sum().clamp_min(1) / 3
+
     lmt = [torch.as_tensor(l, dtype=torch.float32) for l in lm_full]
     eyes = [float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in lm_full]
     lw = landmark_weights()
@@ -360,8 +370,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                 v_now = model(ident[None], expr).expand(P, -1, -1)
                 alb_v = tex.detach().numpy()[uv_px[:, 1], uv_px[:, 0]]
                 for p in range(P):
-                    vc = to_camera(v_now[p], rvec[p], tvec[p])
-                    n = vertex_normals(vc, faces_t)
+                    vc, n = posed(v_now[p], p)
                     sun_dirs[p] = reestimate_light(vc[src].numpy(), n[src].numpy(), alb_v, crops[p], *cam_info[p],
                                                    sun_dirs[p])
                     scenes[p].set_sun(sun_dirs[p])
@@ -369,15 +378,13 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             with torch.no_grad():
                 v_now = model(ident[None], expr).expand(P, -1, -1)
                 for p in range(P):
-                    vc = to_camera(v_now[p], rvec[p], tvec[p])
-                    n = vertex_normals(vc, faces_t)
+                    vc, n = posed(v_now[p], p)
 
                     def photo_loss(d, p=p, vc=vc, n=n):
                         scenes[p].set_sun(d)
                         img = torch.from_numpy(scenes[p].render_np(vc[src], n[src], tex.clamp(0.0, 1.0),
                                                                    amb[p].clamp_min(0), sun[p].clamp_min(0), seed=5))
-                        r = ((img.clamp_min(0) + 1e-3) ** (1 / 2.2) - gam[p]) * masks[p]
-                        return float(torch.sqrt(r * r + 1e-4).sum() / masks[p].sum().clamp_min(1))
+                        return float(photo_term(img, p))
 
                     sun_dirs[p], _ = search_direction(photo_loss, sun_dirs[p])
                     scenes[p].set_sun(sun_dirs[p])
@@ -391,13 +398,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         verts = model(ident[None], expr).expand(P, -1, -1)  # (P, V, 3)
         total = 0.0
         for p in range(P):
-            vc = to_camera(verts[p], rvec[p], tvec[p])
-            n = vertex_normals(vc, faces_t)
+            vc, n = posed(verts[p], p)
             img = scenes[p].render(vc[src], n[src], tex.clamp(0.0, 1.0), amb[p].clamp_min(0), sun[p].clamp_min(0),
                                    seed=seed * 100003 + it * 31 + p)
-            g = (img.clamp_min(0) + 1e-3) ** (1 / 2.2)
-            r = (g - gam[p]) * masks[p]
-            photo = torch.sqrt(r * r + 1e-4).sum() / masks[p].sum().clamp_min(1) / 3
+            photo = photo_term(img, p)
             f = torch.tensor(init.cameras[p].f)
             uvl = project(lm_cam(verts[p], p), f, init.cameras[p].cx, init.cameras[p].cy)
             r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
@@ -426,8 +430,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     with torch.no_grad():
         verts = model(ident[None], expr).expand(P, -1, -1)
         for p in range(P):
-            vc = to_camera(verts[p], rvec[p], tvec[p])
-            n = vertex_normals(vc, faces_t)
+            vc, n = posed(verts[p], p)
             img = scenes[p].render_np(vc[src], n[src], tex, amb[p].clamp_min(0), sun[p].clamp_min(0), spp=32, seed=7)
             renders.append(img)
             m = crops[p].mask
