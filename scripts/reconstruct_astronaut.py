@@ -3,7 +3,7 @@ a render of the reconstruction (dlib's same-person threshold 0.6; target <= 0.5)
 
 Writes results/reconstruct_astronaut/ (the reconstruction), results/reconstruct_astronaut.json and
 docs/reconstruct_astronaut.png (photo crop | render | error map); with ``--light-first`` (the
-light-first schedule) results/reconstruct_astronaut_light_first/ and its .json instead. The astronaut's eyes are 43 px
+light-first schedule) only results/reconstruct_astronaut_light_first.json. The astronaut's eyes are 43 px
 apart, under the default --min-eye-px 80, so this run lowers it to 40 (and says so).
 """
 
@@ -26,7 +26,7 @@ def main() -> int:
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--light-first", action="store_true",
-                    help="the light-first schedule; writes results/reconstruct_astronaut_light_first{,.json} only")
+                    help="the light-first schedule; writes results/reconstruct_astronaut_light_first.json only")
     args = ap.parse_args()
     tag = "_light_first" if args.light_first else ""
     import skimage.data
@@ -44,7 +44,8 @@ def main() -> int:
     photo = skimage.data.astronaut()
     tmp = Path(tempfile.mkdtemp()) / "astronaut.png"
     Image.fromarray(photo).save(tmp)
-    out = REPO / "results" / f"reconstruct_astronaut{tag}"
+    # the light-first run keeps its number only (its meshes and textures would add 3 MB to results/)
+    out = (Path(tempfile.mkdtemp()) if tag else REPO / "results") / f"reconstruct_astronaut{tag}"
     rec = reconstruct([tmp], out, min_eye_px=40, progress=False, light_first=args.light_first)
     model = FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
@@ -76,7 +77,8 @@ def main() -> int:
     d_render = ident_dlib.descriptor(img)
     dist = float(np.linalg.norm(d_photo - d_render)) if d_render is not None else None
     dist_crop = float(np.linalg.norm(d_crop - d_render)) if (d_render is not None and d_crop is not None) else None
-    write_figure((REPO / "docs" / "reconstruct_astronaut.png") if not tag else out / "figure_320.png", [crop], [img])
+    if not tag:
+        write_figure(REPO / "docs" / "reconstruct_astronaut.png", [crop], [img])
     r = {"ID[dlib]_dist_photo_vs_render": dist, "ID[dlib]_dist_crop_vs_render": dist_crop,
          "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
          "pass": dist is not None and dist <= 0.5, "min_eye_px": 40, "eye_px": rec["detections"][0]["eye_px"],
