@@ -83,7 +83,7 @@ def main() -> int:
          "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
          "pass": dist is not None and dist <= 0.5, "min_eye_px": 40, "eye_px": rec["detections"][0]["eye_px"],
          "light_first": bool(args.light_first), "script": "scripts/reconstruct_astronaut.py" + (" --light-first" if tag else ""),
-         "reconstruction": {k: rec[k] for k in ("metrics", "timings_s", "notes")}}
+         "reconstruction": {k: rec[k] for k in ("metrics", "timings_s", "notes", "settings", "versions", "machine")}}
     atomic_write_text(REPO / "results" / f"reconstruct_astronaut{tag}.json", json.dumps(r, indent=1))
     print(json.dumps(r, indent=1))
     return 0

@@ -35,7 +35,7 @@ TEX_SHAPE = (128, 256)
 #: first third of the iterations fits the light against a heavily smoothed albedo at a 4x larger
 #: step, then the texture's optimiser restarts and the light direction is refined on the rendered
 #: loss halfway. Validation faces: light closer to the truth, vertex error 0.54 -> 0.51 %, relit PSNR
-#: 26.5 -> 26.7 dB (27.4 -> 28.1 after one global gain); astronaut ID[dlib] 0.59 -> 0.61-0.62, 1.5x the
+#: 26.5 -> 26.7 dB (27.4 -> 28.1 after one global gain); astronaut ID[dlib] 0.59 -> 0.61-0.63, 1.5x the
 #: time: so it is not the default (docs/reconstruct.md).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
 #: Photometric iterations of the light-first schedule when none are given (a third of them warm up).
