@@ -50,7 +50,8 @@ from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E402
 from mi_lego.reconstruct.landmark_fit import project, rodrigues, to_camera  # noqa: E402
-from mi_lego.reconstruct.photometric import face_mask, linear_to_srgb, srgb_to_linear  # noqa: E402
+from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LIGHT_FIRST_ITERS, face_mask, linear_to_srgb,  # noqa: E402
+                                              srgb_to_linear)
 from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, procedural_albedo, render_photo  # noqa: E402
 
@@ -194,7 +195,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(REPO / "results" / "reconstruct_validation"))
     ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 60; 90 with --light-first)")
-    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default 40; 60 with --light-first)")
+    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 40 / 60)")
     ap.add_argument("--light-first", action="store_true", help="the light-first schedule (photometric.LIGHT_FIRST)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--no-offsets", action="store_true", help="no learned dlib -> ICT landmark correction")
@@ -205,9 +206,9 @@ def main() -> int:
     ap.add_argument("--refine-kw", default="{}", help="JSON keyword arguments for photometric.refine (tuning)")
     args = ap.parse_args()
     if args.iters is None:
-        args.iters = 90 if args.light_first else 60
-    if args.iters_multi is None:
-        args.iters_multi = 60 if args.light_first else 40
+        args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
+    if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
+        args.iters_multi = args.iters * 2 // 3
     t_all = time.perf_counter()
     model = FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)

@@ -38,8 +38,9 @@ TEX_SHAPE = (128, 256)
 #: 26.5 -> 26.7 dB (27.4 -> 28.1 after one global gain); astronaut ID[dlib] 0.59 -> 0.61-0.63, 1.5x the
 #: time: so it is not the default (docs/reconstruct.md).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
-#: Photometric iterations of the light-first schedule when none are given (a third of them warm up).
-LIGHT_FIRST_ITERS = 90
+#: Photometric iterations when none are given: the default schedule, the light-first one (a third of
+#: them warm up).
+DEFAULT_ITERS, LIGHT_FIRST_ITERS = 60, 90
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -274,7 +275,7 @@ class PhotoFit:
 
 
 def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
-           iters: int = 60, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
+           iters: int = DEFAULT_ITERS, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
            w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
@@ -360,6 +361,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         groups.append({"params": [ident], "lr": 0.02})
         groups.append({"params": [expr], "lr": 0.01})
     opt = torch.optim.Adam(groups)
+    light_group = opt.param_groups[1]  # its step changes after the warm-up
     W2 = TEX_SHAPE[1] // 2
     history = []
     uv_px = np.clip(np.floor(uv * np.array([TEX_SHAPE[1], TEX_SHAPE[0]])).astype(int), 0,
@@ -390,7 +392,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     scenes[p].set_sun(sun_dirs[p])
         opt.zero_grad()
         warm = it < warm_frac * iters
-        opt.param_groups[1]["lr"] = lr_light if warm or lr_light_after is None else lr_light_after
+        light_group["lr"] = lr_light if warm or lr_light_after is None else lr_light_after
         if it == math.ceil(warm_frac * iters) and it > 0:
             # the texture's Adam moments were shaped by the heavy smoothness: without this reset the
             # albedo stays too smooth (astronaut photo PSNR 26.7 against 31.0 dB, docs/reconstruct.md)

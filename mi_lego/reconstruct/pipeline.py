@@ -63,10 +63,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     from ..face import FaceModel
     from .landmark_fit import fit_landmarks
     from .landmark_offsets import landmark_offsets
-    from .photometric import LIGHT_FIRST, LIGHT_FIRST_ITERS, make_crop, refine
+    from .photometric import DEFAULT_ITERS, LIGHT_FIRST, LIGHT_FIRST_ITERS, make_crop, refine
 
     if iters is None:
-        iters = LIGHT_FIRST_ITERS if light_first else 60
+        iters = LIGHT_FIRST_ITERS if light_first else DEFAULT_ITERS
     refine_kw = {**(LIGHT_FIRST if light_first else {}), **(refine_kw or {})}
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
