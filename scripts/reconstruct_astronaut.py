@@ -1,7 +1,8 @@
 """Real-photo check: reconstruct skimage.data.astronaut() and measure ID[dlib] between the photo and
 a render of the reconstruction (dlib's same-person threshold 0.6; target <= 0.5).
 
-Writes results/reconstruct_astronaut/ (the reconstruction), results/reconstruct_astronaut.json and
+Writes results/reconstruct_astronaut/ (the reconstruction, without its 16 MB avatar.glb),
+results/reconstruct_astronaut.json and
 docs/reconstruct_astronaut.png (photo crop | render | error map); with ``--light-first`` (the
 light-first schedule) only results/reconstruct_astronaut_light_first.json. The astronaut's eyes are 43 px
 apart, under the default --min-eye-px 80, so this run lowers it to 40 (and says so).
@@ -36,6 +37,7 @@ def main() -> int:
     from mi_lego.export.uv import ict_uvs
     from mi_lego.face import FaceModel
     from mi_lego.io import atomic_write_text
+    from mi_lego.reconstruct.interior import interior_topology, read_interior_ply
     from mi_lego.reconstruct.landmark_fit import Camera, to_camera
     from mi_lego.reconstruct.photometric import TEX_SHAPE, make_crop, srgb_to_linear, vertex_normals
     from mi_lego.reconstruct.pipeline import reconstruct, write_figure
@@ -47,6 +49,8 @@ def main() -> int:
     # the light-first run keeps its number only (its meshes and textures would add 3 MB to results/)
     out = (Path(tempfile.mkdtemp()) if tag else REPO / "results") / f"reconstruct_astronaut{tag}"
     rec = reconstruct([tmp], out, min_eye_px=40, progress=False, light_first=args.light_first)
+    # the glTF avatar (about 16 MB: 53 morph targets of head and interior) is not kept in results/
+    (out / "avatar.glb").unlink(missing_ok=True)
     model = FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
     res = 320
@@ -58,28 +62,42 @@ def main() -> int:
     uv = uvs.uv.copy()
     uv[:, 0] /= 2
     uv[:, 1] = 1 - uv[:, 1]
-    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=64)
+    interior = interior_topology(FaceModel("full").faces.numpy(), 26719)
+    v_in, interior.albedo = read_interior_ply(out / "interior.ply", interior)
+    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=64, interior=interior)
     L = rec["lighting"][0]
     sc.set_sun(L["sun_direction_camera"])
+    rv, tv = (torch.tensor(c[k], dtype=torch.float32) for k in ("rvec", "t"))
     alb = srgb_to_linear(np.asarray(Image.open(out / "albedo.png").convert("RGB")) / 255.0).astype(np.float32)
     ident = torch.tensor(rec["identity"], dtype=torch.float32)
     ex = torch.tensor([[rec["expression"][0][n] for n in model.expression_names]], dtype=torch.float32)
     with torch.no_grad():
-        vc = to_camera(model(ident[None], ex)[0], torch.tensor(c["rvec"], dtype=torch.float32),
-                       torch.tensor(c["t"], dtype=torch.float32))
+        vc = to_camera(model(ident[None], ex)[0], rv, tv)
         n = vertex_normals(vc, model.faces)
         src = torch.as_tensor(uvs.source)
-        img = sc.render_np(vc[src], n[src], torch.as_tensor(alb), np.array(L["ambient_rgb"], np.float32),
-                           np.array(L["sun_irradiance_rgb"], np.float32), spp=64, seed=1)
+        light = (np.array(L["ambient_rgb"], np.float32), np.array(L["sun_irradiance_rgb"], np.float32))
+        # the avatar as written (head + eyes and mouth interior), and the head alone (the mask that
+        # the photometric fit works on) for comparison
+        sc.set_interior(to_camera(torch.as_tensor(v_in, dtype=torch.float32), rv, tv).numpy(), interior.albedo)
+        img = sc.render_np(vc[src], n[src], torch.as_tensor(alb), *light, spp=64, seed=1)
+        sc.set_interior(None)
+        img_head = sc.render_np(vc[src], n[src], torch.as_tensor(alb), *light, spp=64, seed=1)
     ident_dlib = DlibIdentity()
     d_photo = ident_dlib.descriptor(photo, linear=False)
     d_crop = ident_dlib.descriptor(crop.srgb, linear=False)
     d_render = ident_dlib.descriptor(img)
-    dist = float(np.linalg.norm(d_photo - d_render)) if d_render is not None else None
-    dist_crop = float(np.linalg.norm(d_crop - d_render)) if (d_render is not None and d_crop is not None) else None
+    d_head = ident_dlib.descriptor(img_head)
+
+    def dist_to(a, b):
+        return float(np.linalg.norm(a - b)) if (a is not None and b is not None) else None
+
+    dist, dist_crop = dist_to(d_photo, d_render), dist_to(d_crop, d_render)
     if not tag:
         write_figure(REPO / "docs" / "reconstruct_astronaut.png", [crop], [img])
     r = {"ID[dlib]_dist_photo_vs_render": dist, "ID[dlib]_dist_crop_vs_render": dist_crop,
+         "ID[dlib]_dist_photo_vs_render_head_only": dist_to(d_photo, d_head),
+         "render": "head + eyes and mouth interior (interior.ply), 320 px, 64 spp, the fitted light; "
+                   "'head_only': the same without the interior (eye and mouth holes)",
          "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
          "pass": dist is not None and dist <= 0.5, "min_eye_px": 40, "eye_px": rec["detections"][0]["eye_px"],
          "light_first": bool(args.light_first), "script": "scripts/reconstruct_astronaut.py" + (" --light-first" if tag else ""),

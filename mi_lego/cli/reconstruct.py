@@ -48,7 +48,6 @@ def run(args) -> int:
     lm = ", ".join(f"{x['landmark_rms_pct_eye']:.1f}" for x in m)
     ps = ", ".join(f"{x['psnr_mask_db']:.1f}" for x in m)
     print(f"reconstruct: {len(r['photos'])} photo(s) in {r['timings_s']['total']:.0f} s; landmark RMS {lm} % of the "
-          f"eye distance; photo PSNR on the face mask {ps} dB; wrote {args.out}/ (mesh.obj, neutral.obj, albedo.png, "
-          f"figure.png, reconstruction.json)")
+          f"eye distance; photo PSNR on the face mask {ps} dB; wrote {args.out}/ ({', '.join(r['files'])})")
     print(f"note: {r['licence']}")
     return 0

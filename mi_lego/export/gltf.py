@@ -1,4 +1,5 @@
-"""A small glTF 2.0 writer for one triangle mesh with morph targets, a texture and animations.
+"""A small glTF 2.0 writer for one triangle mesh with morph targets, a texture and animations
+(and, optionally, more primitives of that mesh with vertex colours and the same morph targets).
 
 Written by hand (numpy + json) so the layout is ours to check: one buffer, 4-byte aligned
 buffer views, ``min`` / ``max`` on every POSITION accessor (morph targets included), unit
@@ -53,10 +54,26 @@ class Animation:
 
 
 @dataclass
+class Primitive:
+    """A further primitive of the mesh (e.g. eyes and teeth): ``positions`` float32 (V, 3),
+    ``faces`` (F, 3), ``colors`` float (V, 3) linear RGB in [0, 1] (glTF's COLOR_0) or None,
+    ``normals`` (V, 3) or None, ``targets`` float32 (T, V, 3): one per morph target of the mesh (glTF
+    shares the weights between a mesh's primitives). Drawn double-sided, material ``name``."""
+
+    positions: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    targets: np.ndarray | None = None
+    name: str = "part"
+
+
+@dataclass
 class MeshExport:
     """What :func:`write_gltf` writes. Arrays: ``positions`` float32 (V, 3), ``faces`` (F, 3),
     ``normals`` (V, 3) or None, ``uv`` (V, 2) (OBJ convention, v up; flipped on write) or None,
-    ``targets`` float32 (T, V, 3) displacements, ``target_names`` (T,)."""
+    ``targets`` float32 (T, V, 3) displacements, ``target_names`` (T,); ``extra``: further
+    :class:`Primitive` s of the same mesh."""
 
     positions: np.ndarray
     faces: np.ndarray
@@ -70,6 +87,7 @@ class MeshExport:
     mesh_extras: dict[str, Any] = field(default_factory=dict)
     asset_extras: dict[str, Any] = field(default_factory=dict)
     base_color: tuple[float, float, float, float] = (0.8, 0.64, 0.55, 1.0)
+    extra: list[Primitive] = field(default_factory=list)
 
 
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -148,6 +166,27 @@ def build_gltf(m: MeshExport) -> tuple[dict, bytes]:
                            "meshes": [mesh], "materials": [{"name": "skin", "pbrMetallicRoughness": pbr}]}
     if m.asset_extras:
         doc["asset"]["extras"] = m.asset_extras
+    for k, part in enumerate(m.extra):
+        doc["materials"].append({"name": part.name, "doubleSided": True,
+                                 "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 0.5,
+                                                          "baseColorFactor": [1.0, 1.0, 1.0, 1.0]}})
+        pp = np.asarray(part.positions, dtype=np.float32)
+        pa = {"POSITION": buf.accessor(pp, "VEC3", ARRAY_BUFFER, minmax=True)}
+        if part.normals is not None:
+            pa["NORMAL"] = buf.accessor(np.asarray(part.normals, dtype=np.float32), "VEC3", ARRAY_BUFFER)
+        if part.colors is not None:
+            pa["COLOR_0"] = buf.accessor(np.clip(np.asarray(part.colors, dtype=np.float32), 0, 1), "VEC3", ARRAY_BUFFER)
+        pt = 0 if part.targets is None else len(part.targets)
+        if pt != T:
+            raise ExportError(f"primitive {part.name!r} has {pt} morph targets, the mesh {T}: glTF needs one "
+                              "per target in every primitive")
+        pf = np.asarray(part.faces)
+        pr: dict[str, Any] = {"attributes": pa, "mode": 4, "material": k + 1, "indices": buf.accessor(
+            pf.reshape(-1).astype(np.uint16 if len(pp) < 65535 else np.uint32), "SCALAR", ELEMENT_ARRAY_BUFFER)}
+        if T:
+            pr["targets"] = [{"POSITION": buf.accessor(np.asarray(t, dtype=np.float32), "VEC3", ARRAY_BUFFER,
+                                                       minmax=True)} for t in part.targets]
+        mesh["primitives"].append(pr)
     if m.albedo_png is not None:
         if m.uv is None:
             raise ExportError("an albedo texture needs UVs; this template has none (use --template head or narrow)")

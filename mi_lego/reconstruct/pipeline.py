@@ -9,7 +9,13 @@ expression, pose, a UV albedo texture and the lighting photometrically through M
   (``vt`` u halved: both UDIM tiles in one texture), template vertex order (head region);
 - ``neutral.obj``: the same identity with a neutral expression (the avatar's rest shape);
 - ``albedo.png``: the albedo texture (sRGB);
-- ``figure.png``: per photo, crop / render / error map;
+- ``interior.ply`` / ``interior_neutral.ply``: ICT's eyeballs, teeth, gums / tongue and mouth
+  socket at the fitted / neutral expression, with per-vertex colours (sRGB) estimated from the
+  photos (:mod:`.interior`; left out, with a note, when the data folder lacks the full model);
+- ``avatar.glb``: the neutral head (UVs, albedo texture) and the interior (vertex colours), with
+  ICT's 53 ARKit-named blend shapes as morph targets and a clip to the fitted expression
+  (:mod:`mi_lego.export.avatar`);
+- ``figure.png``: per photo, crop / render (with the interior) / error map;
 - ``reconstruction.json``: coefficients, cameras, lighting, fit metrics, timings, notes.
 
 Every photo is read and its face found before anything is written: a bad input writes nothing.
@@ -100,20 +106,40 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     with torch.no_grad():
         v_fit = model(torch.as_tensor(fit.identity)[None], torch.as_tensor(fit.expression[:1]))[0].numpy()
         v_neu = model(torch.as_tensor(fit.identity)[None])[0].numpy()
+    t3 = time.perf_counter()
+    inner, inner_record, renders = fit_interior(model, uvs, fit, crops, res, spp=32)
+    t_in = time.perf_counter() - t3
+    files = ["mesh.obj", "mesh.mtl", "neutral.obj", "neutral.mtl", "albedo.png", "avatar.glb", "figure.png", RESULT_JSON]
+    notes = {str(ph.path): list(ph.notes) for ph in photos}
     write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
     write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
     write_albedo(out / "albedo.png", fit.albedo)
-    write_figure(out / "figure.png", crops, fit.renders)
+    if inner is not None:
+        interior, v_in_fit, v_in_neu, full = inner
+        write_interior_ply(out / "interior.ply", v_in_fit, interior)
+        write_interior_ply(out / "interior_neutral.ply", v_in_neu, interior)
+        files[5:5] = ["interior.ply", "interior_neutral.ply"]
+    else:
+        interior = full = None
+        for n in notes.values():
+            n.append(inner_record["skipped"])
+    from ..export.avatar import avatar_export
+    from ..export.gltf import write_gltf
+
+    write_gltf(out / "avatar.glb", avatar_export(model, uvs, fit.identity, fit.expression[0],
+                                                 (out / "albedo.png").read_bytes(), full, interior))
+    write_figure(out / "figure.png", crops, renders)
     from ..io import machine_info, package_versions
 
     rec = {
         "photos": [str(ph.path) for ph in photos],
-        "notes": {str(ph.path): ph.notes for ph in photos},
+        "notes": notes,
         "detections": [{"box": list(d.box), "n_faces": d.n_faces, "face_index": d.index, "eye_px": d.eye_px,
                         "landmarks": np.round(d.landmarks, 2).tolist()} for d in dets],
         "model": {"region": model.region, "n_verts": model.n_verts, "uv": "ICT-FaceKit generic_neutral_mesh.obj, "
                   "u halved (tile 1 -> [0, 0.5], tile 2 -> [0.5, 1])"},
         "identity": fit.identity.tolist(),
+        "interior": inner_record,
         "expression": [dict(zip(model.expression_names, map(float, e))) for e in fit.expression],
         "cameras": [c.to_dict() for c in fit.cameras],
         "lighting": [{"ambient_rgb": fit.ambient[p].tolist(), "sun_irradiance_rgb": fit.sun[p].tolist(),
@@ -128,14 +154,86 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
                      "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
                      "same_expression": bool(same_expression), "light_first": bool(light_first)},
-        "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph,
+        "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph, "interior": t_in,
                       "total": time.perf_counter() - t0},
         "licence": LICENCE_NOTE,
         "versions": package_versions(), "machine": machine_info(),
-        "files": ["mesh.obj", "mesh.mtl", "neutral.obj", "albedo.png", "figure.png", RESULT_JSON],
+        "files": files,
     }
     atomic_write_text(out / RESULT_JSON, json.dumps(rec, indent=1))
     return rec
+
+
+def fit_interior(model, uvs, fit, crops, res: int, spp: int = 32):
+    """Eyes and mouth interior of ``fit`` (:mod:`.interior`) and renders of the face with them.
+
+    Returns ``((Interior, verts at photo 1's expression, neutral verts, the full FaceModel), record,
+    renders)``; the verts float (N, 3) in the model frame; ``renders`` linear (res, res, 3) per photo. Without the
+    full ICT model in the data folder: ``(None, {"skipped": reason}, fit.renders)``."""
+    import torch
+
+    from ..face import DataNotFoundError, FaceModel, FaceModelError
+    from .interior import PART_NAMES, estimate_albedo, interior_topology
+    from .landmark_fit import to_camera
+    from .photometric import TEX_SHAPE, vertex_normals
+    from .scene import PhotoScene
+
+    try:
+        full = FaceModel("full", data_dir=Path(model.data_path).parent)
+    except (DataNotFoundError, FaceModelError) as e:
+        return None, {"skipped": f"eyes and mouth interior left out: no full ICT-FaceKit model ({e})"}, fit.renders
+    interior = interior_topology(full.faces.numpy(), full.n_verts)
+    idx = torch.as_tensor(interior.index)
+    P = len(crops)
+    head_cam, in_cam, cams, lights = [], [], [], []
+    with torch.no_grad():
+        ident = torch.as_tensor(fit.identity, dtype=torch.float32)[None]
+        for p in range(P):
+            c = fit.cameras[p]
+            vf = to_camera(full(ident, torch.as_tensor(fit.expression[p:p + 1], dtype=torch.float32))[0],
+                           torch.as_tensor(c.rvec, dtype=torch.float32), torch.as_tensor(c.t, dtype=torch.float32))
+            head_cam.append(vf[:model.n_verts])
+            in_cam.append(vf[idx].numpy())
+            cams.append(crops[p].camera_in_crop(c, res)[2:])
+            lights.append((fit.ambient[p], fit.sun[p], fit.sun_dir_cam[p]))
+        v_fit = full(ident, torch.as_tensor(fit.expression[:1], dtype=torch.float32))[0][idx].numpy()
+        v_neu = full(ident)[0][idx].numpy()
+    albedo, seen = estimate_albedo(interior, model.faces.numpy(), [h.numpy() for h in head_cam], in_cam,
+                                   [c.image for c in crops], cams, lights)
+    interior.albedo, interior.seen = albedo, seen
+    uv = uvs.uv.copy()
+    uv[:, 0] /= 2.0
+    uv[:, 1] = 1.0 - uv[:, 1]
+    src = torch.as_tensor(uvs.source)
+    renders = []
+    for p in range(P):
+        fov, ppo, *_ = crops[p].camera_in_crop(fit.cameras[p], res)
+        sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=spp, interior=interior)
+        sc.set_sun(fit.sun_dir_cam[p])
+        sc.set_interior(in_cam[p], albedo)
+        n = vertex_normals(head_cam[p], model.faces)
+        renders.append(sc.render_np(head_cam[p][src], n[src], torch.as_tensor(fit.albedo), fit.ambient[p], fit.sun[p],
+                                    spp=spp, seed=7))
+    record = {"parts": {name: {"vertices": int((interior.part == k).sum()),
+                               "seen": int(((interior.part == k) & seen).sum()),
+                               "albedo_mean_linear": np.round(albedo[interior.part == k].mean(0), 4).tolist()}
+                        for k, name in enumerate(PART_NAMES)},
+              "method": "ICT-FaceKit full-model parts posed by the fitted coefficients; per-vertex albedo = photo / "
+                        "(ambient * AO + sun / pi * max(0, n.l) * V_sun), Mitsuba ray tests; unseen vertices: the "
+                        "part's mean (mi_lego/reconstruct/interior.py)"}
+    return (interior, v_fit, v_neu, full), record, renders
+
+
+def write_interior_ply(path: Path, verts: np.ndarray, interior) -> None:
+    """PLY of the interior (model frame, template part order) with sRGB vertex colours."""
+    import trimesh
+
+    from .photometric import linear_to_srgb
+
+    rgb = np.round(linear_to_srgb(interior.albedo) * 255).astype(np.uint8)
+    mesh = trimesh.Trimesh(np.asarray(verts, np.float64), interior.faces, vertex_colors=rgb, process=False)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_bytes(mesh.export(file_type="ply"))
 
 
 def sun_in_face(cam, d_cam: np.ndarray) -> np.ndarray:

@@ -33,11 +33,13 @@ class PhotoScene:
     """Args: ``faces`` int (F, 3) of the UV-split mesh, ``uv`` float32 (V', 2) in Mitsuba's
     convention (v down), ``tex_shape`` (H, W), ``res`` pixels, ``fov_x`` degrees, principal point
     offsets (fractions of the film, Mitsuba's ``principal_point_offset_x/y``), ``sun_dir``
-    (3,) direction the light travels (camera space), spp / sppc / sppp."""
+    (3,) direction the light travels (camera space), spp / sppc / sppp. ``interior``: an
+    :class:`.interior.Interior` (eyes, mouth) to render with the face, two-sided diffuse with a
+    per-vertex albedo (:meth:`set_interior`; collapsed to a point, so invisible, until then)."""
 
     def __init__(self, faces, uv, tex_shape=(128, 256), res: int = 160, fov_x: float = 30.0,
                  ppo=(0.0, 0.0), sun_dir=(0.3, -0.4, -1.0), spp: int = 8, sppc: int = 4, sppp: int = 1,
-                 background: float = 0.0, variant: str = DEFAULT_VARIANT):
+                 background: float = 0.0, variant: str = DEFAULT_VARIANT, interior=None):
         self.mi = mi = use_variant(variant)
         faces = np.asarray(faces, dtype=np.uint32)
         uv = np.asarray(uv, dtype=np.float32)
@@ -52,6 +54,18 @@ class PhotoScene:
         os.close(fd)
         mesh.write_ply(self._ply)
         tex0 = np.full(tuple(tex_shape) + (3,), 0.5, np.float32)
+        extra = {}
+        self.interior = interior
+        if interior is not None:
+            im = mi.Mesh("interior", interior.n_verts, len(interior.faces), has_vertex_normals=True)
+            ip = mi.traverse(im)
+            ip["faces"] = mi.UInt32(np.asarray(interior.faces, np.uint32).reshape(-1))
+            ip["vertex_positions"] = mi.Float(np.zeros(3 * interior.n_verts, np.float32))
+            ip.update()
+            im.add_attribute("vertex_color", 3, mi.Float(np.full(3 * interior.n_verts, 0.5, np.float32)))
+            im.set_bsdf(mi.load_dict({"type": "twosided", "bsdf": {
+                "type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}}))
+            extra["interior"] = im
         self.scene = mi.load_dict({
             "type": "scene",
             "integrator": {"type": "direct_projective", "sppc": int(sppc), "sppp": int(sppp), "sppi": 0},
@@ -70,6 +84,7 @@ class PhotoScene:
                      "bsdf": {"type": "diffuse", "reflectance": {
                          "type": "bitmap", "bitmap": mi.Bitmap(tex0), "raw": True, "filter_type": "bilinear",
                          "wrap_mode": "clamp"}}},
+            **extra,
         })
         self.params = mi.traverse(self.scene)
         self.k_pos, self.k_nrm = "face.vertex_positions", "face.vertex_normals"
@@ -98,6 +113,25 @@ class PhotoScene:
             "sampler": {"type": "independent", "sample_count": self.spp},
             "film": {"type": "hdrfilm", "width": self.res, "height": self.res, "rfilter": {"type": "box"},
                      "sample_border": True, "pixel_format": "rgb"}})
+
+    def set_interior(self, pos=None, albedo=None) -> None:
+        """Place the interior: camera-space ``pos`` float (N, 3) and linear ``albedo`` (N, 3), or
+        None to hide it (every vertex at one point: zero-area triangles, which no ray hits)."""
+        import drjit as dr
+
+        from .interior import _normals
+
+        if self.interior is None:
+            raise ValueError("PhotoScene.set_interior: this scene was made without an interior")
+        mi, N = self.mi, self.interior.n_verts
+        p = np.zeros((N, 3)) if pos is None else np.asarray(pos, np.float64)
+        nrm = np.tile([0.0, 0.0, 1.0], (N, 1)) if pos is None else _normals(p, self.interior.faces)
+        with dr.suspend_grad():
+            self.params["interior.vertex_positions"] = mi.Float(p.astype(np.float32).reshape(-1))
+            self.params["interior.vertex_normals"] = mi.Float(nrm.astype(np.float32).reshape(-1))
+            if albedo is not None:
+                self.params["interior.vertex_color"] = mi.Float(np.asarray(albedo, np.float32).reshape(-1))
+            self.params.update()
 
     def set_sun(self, direction) -> None:
         """Direction the directional light travels, camera space (not differentiable)."""

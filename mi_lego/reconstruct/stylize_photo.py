@@ -8,6 +8,8 @@ template's vertex order, so ICT's UV layout -- and with it the
 person's albedo (``albedo.png``) -- carries over unchanged. The stylized face is rendered through
 the eval rig's front camera (``scenes/eval.xml``, ``l0_front``) under a new light (the rig's key
 light and ambient, not the photo's), next to the unstylized reconstruction under the same light.
+The eyes and mouth interior (``interior.ply``, when the reconstruction has it) moves with the
+stylized face around it (:func:`.interior.carry`) and is written as ``stylized_interior.ply``.
 """
 
 from __future__ import annotations
@@ -66,6 +68,16 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     out_dir, mesh_name = (out.parent, out.name) if out.suffix.lower() == ".obj" else (out, "stylized.obj")
     out_dir.mkdir(parents=True, exist_ok=True)
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
+    inner = _interior(folder, neutral)
+    files = [str(out_dir / mesh_name)]
+    if inner is not None:
+        from .interior import carry
+        from .pipeline import write_interior_ply
+
+        interior, v_in = inner
+        v_in_sty = carry(interior, v_in, v_rec, v_sty)
+        write_interior_ply(out_dir / "stylized_interior.ply", v_in_sty, interior)
+        files.append(str(out_dir / "stylized_interior.ply"))
     with atomic_path(out_dir / "albedo.png") as tmp:
         shutil.copyfile(folder / "albedo.png", tmp)
     write_obj(out_dir / mesh_name, v_sty, uvs, "albedo.png")
@@ -75,14 +87,17 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     uv[:, 0] /= 2
     uv[:, 1] = 1 - uv[:, 1]
     ppo_y = 0.0
-    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=view.fov, ppo=(0.0, ppo_y), spp=spp)
+    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=view.fov, ppo=(0.0, ppo_y), spp=spp,
+                    interior=None if inner is None else inner[0])
     sc.set_sun(NEW_LIGHT["sun_dir"])
     alb = torch.as_tensor(srgb_to_linear(np.asarray(Image.open(folder / "albedo.png").convert("RGB")) / 255.0),
                           dtype=torch.float32)
     src = torch.as_tensor(uvs.source)
     panels = []
-    for v in (v_rec, v_sty):
+    for k, v in enumerate((v_rec, v_sty)):
         vc = torch.as_tensor(v - view.origin.astype(np.float32), dtype=torch.float32)
+        if inner is not None:
+            sc.set_interior((v_in, v_in_sty)[k] - view.origin, inner[0].albedo)
         n = vertex_normals(vc, model.faces)
         img = sc.render_np(vc[src], n[src], alb, np.full(3, NEW_LIGHT["ambient"], np.float32),
                            np.full(3, NEW_LIGHT["sun"], np.float32), spp=spp, seed=1)
@@ -91,6 +106,29 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
         Image.fromarray(np.concatenate(panels, 1)).save(tmp, format="PNG")
     r = {"reconstruction": str(folder), "style": style.name, "mesh": str(out_dir / mesh_name),
          "render": str(out_dir / "stylized_relit.png"), "light": NEW_LIGHT, "camera": "scenes/eval.xml l0_front",
-         "neutral": neutral, "displacement_mean": float(np.linalg.norm(v_sty - v_rec, axis=1).mean())}
+         "neutral": neutral, "displacement_mean": float(np.linalg.norm(v_sty - v_rec, axis=1).mean()),
+         "files": files + [str(out_dir / "albedo.png"), str(out_dir / "stylized_relit.png")],
+         "interior": None if inner is None else "stylized_interior.ply (moved with the face: interior.carry)"}
     atomic_write_text(out_dir / "stylized.json", json.dumps(r, indent=1))
     return r
+
+
+def _interior(folder: Path, neutral: bool):
+    """(Interior with its albedo, verts (N, 3)) of the reconstruction in ``folder``, or None when it
+    has none (an older reconstruction, or a data folder without the full model)."""
+    from ..face import DataNotFoundError, FaceModel, FaceModelError
+    from .interior import interior_topology, read_interior_ply
+
+    ply = folder / ("interior_neutral.ply" if neutral else "interior.ply")
+    if not ply.is_file():
+        return None
+    try:
+        full = FaceModel("full")
+    except (DataNotFoundError, FaceModelError):
+        return None
+    interior = interior_topology(full.faces.numpy(), full.n_verts)
+    try:
+        v, interior.albedo = read_interior_ply(ply, interior)
+    except ValueError as e:
+        raise ReconstructError(str(e)) from None
+    return interior, v

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
@@ -28,3 +29,90 @@ def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, light_first):
     assert rec["settings"]["light_first"] is light_first and rec["settings"]["iters"] == 4
     assert rec["settings"]["refine"] == (LIGHT_FIRST if light_first else {})
     assert all((out / f).is_file() for f in rec["files"])
+
+
+def test_cli_reconstruct_writes_the_interior(tmp_path, capsys):
+    """The eyes and mouth interior comes with the reconstruction: two PLYs of ICT's parts with
+    colours, and the JSON's per-part record; the astronaut's open smile and eyes are seen."""
+    from PIL import Image
+
+    from mi_lego.cli import main
+    from mi_lego.face import FaceModel
+    from mi_lego.reconstruct.interior import PART_NAMES, interior_topology, read_interior_ply
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(skimage_data.astronaut()).save(photo)
+    out = tmp_path / "out"
+    args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "2",
+            "--lm-iters", "20", "--res", "64", "--spp", "1"]
+    assert main(args) == 0, capsys.readouterr().err
+    rec = json.loads((out / "reconstruction.json").read_text())
+    assert {"interior.ply", "interior_neutral.ply"} <= set(rec["files"])
+    parts = rec["interior"]["parts"]
+    assert set(parts) == set(PART_NAMES)
+    assert parts["sclera_left"]["seen"] > 0 and parts["sclera_right"]["seen"] > 0 and parts["teeth"]["seen"] > 0
+    full = FaceModel("full")
+    it = interior_topology(full.faces.numpy(), full.n_verts)
+    v_fit, alb = read_interior_ply(out / "interior.ply", it)
+    v_neu, _ = read_interior_ply(out / "interior_neutral.ply", it)
+    assert np.isfinite(v_fit).all() and 0 <= alb.min() and alb.max() <= 1
+    assert np.abs(v_fit - v_neu).max() > 1e-3  # the smile moves the jaw and teeth
+
+
+def test_interior_is_skipped_without_the_full_model(tmp_path):
+    """A data folder with the head model only: no interior, one note, the fit's own renders."""
+    from types import SimpleNamespace
+
+    from mi_lego.face import FaceModel
+    from mi_lego.reconstruct.pipeline import fit_interior
+
+    head = FaceModel("head")
+    for f in (head.data_path, head.data_path.parent / "vertex_indices.json"):
+        (tmp_path / f.name).symlink_to(f)
+    only_head = FaceModel("head", data_dir=tmp_path)
+    renders = [np.zeros((4, 4, 3), np.float32)]
+    inner, record, out = fit_interior(only_head, None, SimpleNamespace(renders=renders), [None], 4)
+    assert inner is None and out is renders
+    assert "interior left out" in record["skipped"]
+
+
+def test_avatar_glb_is_the_face_model(tmp_path):
+    """avatar.glb's linear blend of morph targets is ICT-FaceKit at the identity, head and interior
+    alike, for any weights; the texture and vertex colours are carried."""
+    import torch
+
+    from mi_lego.export.avatar import avatar_export
+    from mi_lego.export.gltf import accessor_array, read_gltf, write_gltf
+    from mi_lego.export.uv import ict_uvs
+    from mi_lego.face import FaceModel
+    from mi_lego.reconstruct.interior import interior_topology
+
+    head, full = FaceModel("head"), FaceModel("full")
+    uvs = ict_uvs(head.faces.numpy(), head.n_verts)
+    it = interior_topology(full.faces.numpy(), full.n_verts)
+    rng = np.random.default_rng(3)
+    it.albedo = rng.uniform(0, 1, (it.n_verts, 3)).astype(np.float32)
+    ident = head.sample_identity(1, 5, 0.8)[0].numpy()
+    e_fit = rng.uniform(0, 0.6, head.n_expression).astype(np.float32)
+    png = (tmp_path / "a.png")
+    from PIL import Image
+
+    Image.fromarray(np.full((8, 16, 3), 200, np.uint8)).save(png)
+    write_gltf(tmp_path / "avatar.glb", avatar_export(head, uvs, ident, e_fit, png.read_bytes(), full, it))
+    doc, data = read_gltf(tmp_path / "avatar.glb")
+    face, inner = doc["meshes"][0]["primitives"]
+    assert doc["meshes"][0]["extras"]["targetNames"] == list(head.expression_names)
+    w = rng.uniform(0, 1, head.n_expression).astype(np.float32)
+    with torch.no_grad():
+        want_full = full(torch.as_tensor(ident)[None], torch.as_tensor(w)[None])[0].numpy()
+    for prim, want in ((face, want_full[:head.n_verts][uvs.source]), (inner, want_full[it.index])):
+        got = accessor_array(doc, data, prim["attributes"]["POSITION"]).astype(np.float64)
+        for k, t in enumerate(prim["targets"]):
+            got = got + w[k] * accessor_array(doc, data, t["POSITION"])
+        assert np.abs(got - want).max() < 1e-4
+    colors = accessor_array(doc, data, inner["attributes"]["COLOR_0"])
+    assert np.abs(colors - it.albedo).max() < 1e-6
+    assert doc["materials"][face["material"]]["pbrMetallicRoughness"]["baseColorTexture"]["index"] == 0
+    assert doc["materials"][inner["material"]]["doubleSided"] is True
+    clip = accessor_array(doc, data, doc["animations"][0]["samplers"][0]["output"]).reshape(3, -1)
+    np.testing.assert_allclose(clip[1], e_fit, atol=1e-7)
