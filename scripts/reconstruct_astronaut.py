@@ -1,7 +1,8 @@
 """Real-photo check: reconstruct skimage.data.astronaut() and measure ID[dlib] between the photo and
 a render of the reconstruction (dlib's same-person threshold 0.6; target <= 0.5).
 
-Writes results/reconstruct_astronaut/ (the reconstruction, without its 16 MB avatar.glb),
+Writes results/reconstruct_astronaut/ (the reconstruction; its face-model-derived meshes -- OBJ, PLY and
+the 16 MB avatar.glb -- are git-ignored),
 results/reconstruct_astronaut.json and
 docs/reconstruct_astronaut.png (photo crop | render | error map); with ``--light-first`` (the
 light-first schedule) only results/reconstruct_astronaut_light_first.json. The astronaut's eyes are 43 px
