@@ -4,8 +4,8 @@ a render of the reconstruction (dlib's same-person threshold 0.6; target <= 0.5)
 Writes results/reconstruct_astronaut/ (the reconstruction; its face-model-derived meshes -- OBJ, PLY and
 the 16 MB avatar.glb -- are git-ignored),
 results/reconstruct_astronaut.json and
-docs/reconstruct_astronaut.png (photo crop | render | error map); with ``--light-first`` (the
-light-first schedule) only results/reconstruct_astronaut_light_first.json. The astronaut's eyes are 43 px
+docs/reconstruct_astronaut.png (photo crop | render | error map); with ``--no-light-first`` (the
+one-stage schedule, the default before 22 December) only results/reconstruct_astronaut_plain.json. The astronaut's eyes are 43 px
 apart, under the default --min-eye-px 80, so this run lowers it to 40 (and says so).
 """
 
@@ -27,10 +27,11 @@ def main() -> int:
     import argparse
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--light-first", action="store_true",
-                    help="the light-first schedule; writes results/reconstruct_astronaut_light_first.json only")
+    ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
+                    help="the light-first schedule (the default); --no-light-first: the one-stage schedule, "
+                         "writes results/reconstruct_astronaut_plain.json only")
     args = ap.parse_args()
-    tag = "_light_first" if args.light_first else ""
+    tag = "" if args.light_first else "_plain"
     import skimage.data
     from PIL import Image
 
@@ -47,7 +48,7 @@ def main() -> int:
     photo = skimage.data.astronaut()
     tmp = Path(tempfile.mkdtemp()) / "astronaut.png"
     Image.fromarray(photo).save(tmp)
-    # the light-first run keeps its number only (its meshes and textures would add 3 MB to results/)
+    # the --no-light-first run keeps its number only (its meshes and textures would add 3 MB to results/)
     out = (Path(tempfile.mkdtemp()) if tag else REPO / "results") / f"reconstruct_astronaut{tag}"
     rec = reconstruct([tmp], out, min_eye_px=40, progress=False, light_first=args.light_first)
     # the glTF avatar (about 16 MB: 53 morph targets of head and interior) is not kept in results/
@@ -101,7 +102,7 @@ def main() -> int:
                    "'head_only': the same without the interior (eye and mouth holes)",
          "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
          "pass": dist is not None and dist <= 0.5, "min_eye_px": 40, "eye_px": rec["detections"][0]["eye_px"],
-         "light_first": bool(args.light_first), "script": "scripts/reconstruct_astronaut.py" + (" --light-first" if tag else ""),
+         "light_first": bool(args.light_first), "script": "scripts/reconstruct_astronaut.py" + (" --no-light-first" if tag else ""),
          "reconstruction": {k: rec[k] for k in ("metrics", "timings_s", "notes", "settings", "versions", "machine")}}
     atomic_write_text(REPO / "results" / f"reconstruct_astronaut{tag}.json", json.dumps(r, indent=1))
     print(json.dumps(r, indent=1))

@@ -24,7 +24,8 @@ per photo) and with ``--same-camera --same-expression``, which is how they were 
 one held expression); the 3-view target is judged on the second.
 
 Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_validation.py`
-(about 10 minutes on 2 cores; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
+(about 15 minutes on 2 cores; `--no-light-first` for the one-stage schedule, which writes
+results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
 reuse the rendered photos between runs).
 """
@@ -193,10 +194,13 @@ def photos(c, cache, model, uvs, alb, ident, ex, work: Path, photo_cache: str, s
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(REPO / "results" / "reconstruct_validation"))
-    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 60; 90 with --light-first)")
+    ap.add_argument("--out", help="output stem (default results/reconstruct_validation; "
+                                  "results/reconstruct_validation_plain with --no-light-first)")
+    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 90; 60 with --no-light-first)")
     ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 40 / 60)")
-    ap.add_argument("--light-first", action="store_true", help="the light-first schedule (photometric.LIGHT_FIRST)")
+    ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
+                    help="the light-first schedule (photometric.LIGHT_FIRST; reconstruct's default); "
+                         "--no-light-first: the one-stage schedule")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--no-offsets", action="store_true", help="no learned dlib -> ICT landmark correction")
     ap.add_argument("--photo-cache", default="", help="folder to keep / reuse the rendered photos")
@@ -205,6 +209,8 @@ def main() -> int:
                          "set, use other seeds to tune")
     ap.add_argument("--refine-kw", default="{}", help="JSON keyword arguments for photometric.refine (tuning)")
     args = ap.parse_args()
+    if args.out is None:
+        args.out = str(REPO / "results" / ("reconstruct_validation" if args.light_first else "reconstruct_validation_plain"))
     if args.iters is None:
         args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
     if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
@@ -346,7 +352,7 @@ def markdown(rec) -> str:
          "docs/reconstruct.md. Photos: " + rec["settings"]["photo"] + f"; iterations {rec['settings']['iters']} "
          f"(1 view) / {rec['settings']['iters_multi']} (3 views); learned dlib -> ICT landmark correction "
          f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
-         f"{'on (`--light-first`)' if rec['settings'].get('light_first') else 'off'}; total run {rec['time_s']:.0f} s on "
+         f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",
          "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "
          "| relit PSNR dB (gain) | SSIM | landmarks % IOD | dlib vs truth % | f fit / true px | time s |",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 
 def register(sub) -> None:
     from ..reconstruct.detect import MIN_EYE_PX
@@ -13,10 +15,10 @@ def register(sub) -> None:
     p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
                    help="refuse faces with fewer pixels between the eye centres")
     p.add_argument("--res", type=int, default=160, help="render / crop size of the photometric fit (pixels)")
-    p.add_argument("--iters", type=int, help="photometric iterations (default 60; 90 with --light-first)")
-    p.add_argument("--light-first", action="store_true",
-                   help="fit the light against a smooth albedo first (better light on synthetic faces, "
-                        "slower; docs/reconstruct.md)")
+    p.add_argument("--iters", type=int, help="photometric iterations (default 90; 60 with --no-light-first)")
+    p.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
+                   help="fit the light against a smooth albedo first; --no-light-first: the earlier one-stage "
+                        "schedule (1.5x faster, worse light, shape and landmarks; docs/reconstruct.md)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",

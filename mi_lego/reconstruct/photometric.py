@@ -6,7 +6,8 @@ The face-model mesh is rendered in camera space by :class:`mi_lego.reconstruct.s
 comes from the landmark fit and stays fixed here. The light's direction is found per photo by a
 search over directions of the best shading fit ``a + s max(0, n . l)`` (:func:`estimate_light`).
 The light's colour / strength and the ambient term are optimised by gradient. The light-first
-schedule (:data:`LIGHT_FIRST`, opt-in) adds a warm-up: for the first ``warm_frac`` of the
+schedule (:data:`LIGHT_FIRST`, ``reconstruct``'s default; :func:`refine`'s own defaults are the
+one-stage schedule) adds a warm-up: for the first ``warm_frac`` of the
 iterations the albedo's smoothness weight is ``warm_smooth`` times larger, so the light, not a
 texture that bakes the shading in, explains the photo's shading first; and, at ``dir_search_at``
 of the iterations, a pattern search of the direction on the rendered photo loss
@@ -31,15 +32,15 @@ from .landmark_fit import Camera, LandmarkFit, landmark_weights, project, to_cam
 
 #: Albedo texture (H, W): ICT's two UDIM tiles side by side (u in [0, 2] -> [0, 1]).
 TEX_SHAPE = (128, 256)
-#: :func:`refine` settings of the light-first schedule (``mi-lego reconstruct --light-first``): the
-#: first third of the iterations fits the light against a heavily smoothed albedo at a 4x larger
-#: step, then the texture's optimiser restarts and the light direction is refined on the rendered
-#: loss halfway. Validation faces: light closer to the truth, vertex error 0.54 -> 0.51 %, relit PSNR
-#: 26.5 -> 26.7 dB (27.4 -> 28.1 after one global gain); astronaut ID[dlib] 0.59 -> 0.61-0.63, 1.5x the
-#: time: so it is not the default (docs/reconstruct.md).
+#: :func:`refine` settings of the light-first schedule (``mi-lego reconstruct``'s default since 22
+#: December; ``--no-light-first`` leaves them out): the first third of the iterations fits the light
+#: against a heavily smoothed albedo at a 4x larger step, then the texture's optimiser restarts and
+#: the light direction is refined on the rendered loss halfway. Against the one-stage schedule on
+#: the validation faces: light closer to the truth, vertex error, landmarks and relit PSNR better;
+#: astronaut ID[dlib] of the avatar 0.49 -> 0.47; 1.5x the time (docs/reconstruct.md).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
-#: Photometric iterations when none are given: the default schedule, the light-first one (a third of
-#: them warm up).
+#: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
+#: of them warm up).
 DEFAULT_ITERS, LIGHT_FIRST_ITERS = 60, 90
 
 
@@ -295,7 +296,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     the texture's Adam state is reset and the light's step becomes ``lr_light_after`` (None: unchanged);
     ``dir_search_at`` in (0, 1): at that fraction, refine each light direction by
     :func:`search_direction` on the rendered loss (0: never). :data:`LIGHT_FIRST` switches the last
-    three on (``mi-lego reconstruct --light-first``); measured on the tuning and validation faces
+    three on (``mi-lego reconstruct``'s default); measured on the tuning and validation faces
     and the astronaut in docs/reconstruct.md."""
     from .scene import PhotoScene
 

@@ -52,7 +52,7 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
                 res: int = 160, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
-                same_camera: bool = False, same_expression: bool = False, light_first: bool = False) -> dict:
+                same_camera: bool = False, same_expression: bool = False, light_first: bool = True) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -60,8 +60,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     Several photos: ``same_camera`` fits one focal length for all of them (one camera, one zoom;
     the photos must have one size), ``same_expression`` one expression (a face held still while it
     is photographed from several sides); by default each photo has its own of both.
-    ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`; ``refine_kw`` still
-    overrides it). ``iters``: photometric iterations (default 60; 90 with ``light_first``)."""
+    ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`, the default since
+    22 December; ``refine_kw`` still overrides it); False: the one-stage schedule. ``iters``:
+    photometric iterations (default 90; 60 without ``light_first``)."""
     import torch
     from tqdm import tqdm
 

@@ -12,8 +12,9 @@ pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
 skimage_data = pytest.importorskip("skimage.data")
 
 
-@pytest.mark.parametrize("light_first", [False, True])
-def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, light_first):
+@pytest.mark.parametrize("flag,light_first", [([], True), (["--no-light-first"], False), (["--light-first"], True)])
+def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first):
+    """The light-first schedule is the default; --no-light-first switches it off."""
     from PIL import Image
 
     from mi_lego.cli import main
@@ -23,7 +24,7 @@ def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, light_first):
     Image.fromarray(skimage_data.astronaut()).save(photo)
     out = tmp_path / "out"
     args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "4",
-            "--lm-iters", "20", "--res", "32", "--spp", "1"] + (["--light-first"] if light_first else [])
+            "--lm-iters", "20", "--res", "32", "--spp", "1"] + flag
     assert main(args) == 0, capsys.readouterr().err
     rec = json.loads((out / "reconstruction.json").read_text())
     assert rec["settings"]["light_first"] is light_first and rec["settings"]["iters"] == 4
