@@ -21,6 +21,7 @@ vertices, else the mirror part's (left / right eye), else :data:`DEFAULT_ALBEDO`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -82,14 +83,6 @@ def interior_topology(full_faces, n_full: int) -> Interior:
     remap[index] = np.arange(len(index))
     keep = (part_of[faces] >= 0).all(1)
     return Interior(index, remap[faces[keep]], part_of[index])
-
-
-def _normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    n = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def _frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -166,12 +159,14 @@ def estimate_albedo(interior: Interior, head_faces, head_verts_cam, verts_cam, i
     irradiance (3,), sun direction (3,))`` as :class:`.scene.PhotoScene` renders them. Photos are
     combined by a weighted mean (weight: the view cosine times the shading). Needs a Mitsuba
     variant set (:func:`mi_lego.render.backend.use_variant`)."""
+    from ..mesh import vertex_normals_np
+
     N = interior.n_verts
     acc, wsum = np.zeros((N, 3)), np.zeros(N)
     for hv, v, img, (f, cx, cy), (amb, sun, sdir) in zip(head_verts_cam, verts_cam, images, cameras, lights):
         v = np.asarray(v, np.float64)
         scene = ray_scene(hv, head_faces, v, interior.faces)
-        n = _normals(v, interior.faces)
+        n = vertex_normals_np(v, interior.faces, degenerate="up")
         dist = np.linalg.norm(v, axis=1)
         view = v / np.maximum(dist, 1e-12)[:, None]  # camera -> vertex
         cosv = -(n * view).sum(1)
@@ -214,6 +209,20 @@ def estimate_albedo(interior: Interior, head_faces, head_verts_cam, verts_cam, i
     return albedo.astype(np.float32), seen
 
 
+def write_interior_ply(path, verts, interior: Interior) -> None:
+    """PLY of ``interior`` at ``verts`` float (N, 3) (model frame, template part order) with its
+    albedo as sRGB vertex colours; written atomically."""
+    import trimesh
+
+    from ..io import atomic_path
+    from .photometric import linear_to_srgb
+
+    rgb = np.round(linear_to_srgb(interior.albedo) * 255).astype(np.uint8)
+    mesh = trimesh.Trimesh(np.asarray(verts, np.float64), interior.faces, vertex_colors=rgb, process=False)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_bytes(mesh.export(file_type="ply"))
+
+
 def read_interior_ply(path, interior: Interior) -> tuple[np.ndarray, np.ndarray]:
     """Vertices float32 (N, 3) and linear albedo float32 (N, 3) of an ``interior.ply`` written by
     ``reconstruct`` for ``interior``'s topology (raises ValueError for another one)."""
@@ -234,24 +243,14 @@ GROUPS = {"eye_left": ("sclera_left", "iris_left"), "eye_right": ("sclera_right"
           "mouth": ("mouth_socket", "gums_tongue", "teeth")}
 
 
-def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares ``dst ~ s R src + t`` (Umeyama 1991): (s, R (3, 3), t (3,))."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / max((a ** 2).sum() / len(src), 1e-18))
-    return s, R, mu_d - s * R @ mu_s
-
-
 def carry(interior: Interior, verts, head_rest, head_new, reach: float = 1.6) -> np.ndarray:
     """The interior ``verts`` float (N, 3), placed for ``head_rest`` (V, 3), moved with the head
     when it becomes ``head_new`` (V, 3) (a stylization): each of :data:`GROUPS` takes the similarity
     transform (scale, rotation, translation) that best maps the head vertices around it -- within
     ``reach`` times the group's radius of its centre -- from rest to new. A similarity keeps an
     eyeball round while the eye region grows or moves. Returns float32 (N, 3)."""
+    from ..mesh.registration import umeyama
+
     verts = np.asarray(verts, np.float64)
     hr, hn = np.asarray(head_rest, np.float64), np.asarray(head_new, np.float64)
     out = verts.copy()
@@ -262,6 +261,5 @@ def carry(interior: Interior, verts, head_rest, head_new, reach: float = 1.6) ->
         near = np.linalg.norm(hr - c, axis=1) < reach * radius
         if near.sum() < 10:
             raise ValueError(f"interior.carry: only {int(near.sum())} head vertices near the {parts[0]}")
-        s, R, t = _similarity(hr[near], hn[near])
-        out[m] = s * verts[m] @ R.T + t
+        out[m] = umeyama(hr[near], hn[near]).apply(verts[m])
     return out.astype(np.float32)

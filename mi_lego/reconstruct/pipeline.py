@@ -110,16 +110,16 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     t3 = time.perf_counter()
     inner, inner_record, renders = fit_interior(model, uvs, fit, crops, res, spp=32)
     t_in = time.perf_counter() - t3
-    files = ["mesh.obj", "mesh.mtl", "neutral.obj", "neutral.mtl", "albedo.png", "avatar.glb", "figure.png", RESULT_JSON]
     notes = {str(ph.path): list(ph.notes) for ph in photos}
     write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
     write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
     write_albedo(out / "albedo.png", fit.albedo)
     if inner is not None:
+        from .interior import write_interior_ply
+
         interior, v_in_fit, v_in_neu, full = inner
         write_interior_ply(out / "interior.ply", v_in_fit, interior)
         write_interior_ply(out / "interior_neutral.ply", v_in_neu, interior)
-        files[5:5] = ["interior.ply", "interior_neutral.ply"]
     else:
         interior = full = None
         for n in notes.values():
@@ -130,6 +130,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     write_gltf(out / "avatar.glb", avatar_export(model, uvs, fit.identity, fit.expression[0],
                                                  (out / "albedo.png").read_bytes(), full, interior))
     write_figure(out / "figure.png", crops, renders)
+    files = ["mesh.obj", "mesh.mtl", "neutral.obj", "neutral.mtl", "albedo.png",
+             *(["interior.ply", "interior_neutral.ply"] if interior is not None else []),
+             "avatar.glb", "figure.png", RESULT_JSON]
     from ..io import machine_info, package_versions
 
     rec = {
@@ -223,18 +226,6 @@ def fit_interior(model, uvs, fit, crops, res: int, spp: int = 32):
                         "(ambient * AO + sun / pi * max(0, n.l) * V_sun), Mitsuba ray tests; unseen vertices: the "
                         "part's mean (mi_lego/reconstruct/interior.py)"}
     return (interior, v_fit, v_neu, full), record, renders
-
-
-def write_interior_ply(path: Path, verts: np.ndarray, interior) -> None:
-    """PLY of the interior (model frame, template part order) with sRGB vertex colours."""
-    import trimesh
-
-    from .photometric import linear_to_srgb
-
-    rgb = np.round(linear_to_srgb(interior.albedo) * 255).astype(np.uint8)
-    mesh = trimesh.Trimesh(np.asarray(verts, np.float64), interior.faces, vertex_colors=rgb, process=False)
-    with atomic_path(path) as tmp:
-        Path(tmp).write_bytes(mesh.export(file_type="ply"))
 
 
 def sun_in_face(cam, d_cam: np.ndarray) -> np.ndarray:

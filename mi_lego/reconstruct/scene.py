@@ -119,13 +119,13 @@ class PhotoScene:
         None to hide it (every vertex at one point: zero-area triangles, which no ray hits)."""
         import drjit as dr
 
-        from .interior import _normals
+        from ..mesh import vertex_normals_np
 
         if self.interior is None:
             raise ValueError("PhotoScene.set_interior: this scene was made without an interior")
         mi, N = self.mi, self.interior.n_verts
         p = np.zeros((N, 3)) if pos is None else np.asarray(pos, np.float64)
-        nrm = np.tile([0.0, 0.0, 1.0], (N, 1)) if pos is None else _normals(p, self.interior.faces)
+        nrm = np.tile([0.0, 0.0, 1.0], (N, 1)) if pos is None else vertex_normals_np(p, self.interior.faces, degenerate="up")
         with dr.suspend_grad():
             self.params["interior.vertex_positions"] = mi.Float(p.astype(np.float32).reshape(-1))
             self.params["interior.vertex_normals"] = mi.Float(nrm.astype(np.float32).reshape(-1))

@@ -71,8 +71,7 @@ def stylize_photo(folder, style, out, neutral: bool = False, res: int = 256, spp
     inner = _interior(folder, neutral)
     files = [str(out_dir / mesh_name)]
     if inner is not None:
-        from .interior import carry
-        from .pipeline import write_interior_ply
+        from .interior import carry, write_interior_ply
 
         interior, v_in = inner
         v_in_sty = carry(interior, v_in, v_rec, v_sty)

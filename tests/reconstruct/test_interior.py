@@ -160,8 +160,7 @@ def test_hidden_interior_leaves_the_face_render_unchanged(setup):
 
 
 def test_ply_round_trip(setup, tmp_path):
-    from mi_lego.reconstruct.interior import interior_topology, read_interior_ply
-    from mi_lego.reconstruct.pipeline import write_interior_ply
+    from mi_lego.reconstruct.interior import interior_topology, read_interior_ply, write_interior_ply
 
     full, head, _, it = setup
     _, iv = _posed(full, head, it, 0.2)
@@ -199,9 +198,8 @@ def test_stylized_reconstruction_carries_the_interior(tmp_path, setup):
     from PIL import Image
 
     from mi_lego.lego.stylize import load_style
-    from mi_lego.reconstruct.interior import PART_NAMES, read_interior_ply
+    from mi_lego.reconstruct.interior import PART_NAMES, read_interior_ply, write_interior_ply
     from mi_lego.reconstruct.photometric import TEX_SHAPE
-    from mi_lego.reconstruct.pipeline import write_interior_ply
     from mi_lego.reconstruct.stylize_photo import stylize_photo
 
     full, head, _, it = setup
