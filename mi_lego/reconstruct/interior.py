@@ -230,7 +230,9 @@ def read_interior_ply(path, interior: Interior) -> tuple[np.ndarray, np.ndarray]
 
     from .photometric import srgb_to_linear
 
-    m = trimesh.load(str(path), process=False)
+    m = trimesh.load(str(path), process=False)  # ValueError for a file that is not a mesh
+    if not isinstance(m, trimesh.Trimesh):
+        raise ValueError(f"{path}: not a triangle mesh ({type(m).__name__}); rerun `mi-lego reconstruct`")
     if len(m.vertices) != interior.n_verts or not np.array_equal(np.asarray(m.faces), interior.faces):
         raise ValueError(f"{path}: not an interior mesh of this face model ({len(m.vertices)} vertices, "
                          f"expected {interior.n_verts})")

@@ -174,6 +174,13 @@ def test_ply_round_trip(setup, tmp_path):
     other.faces = other.faces[:-1]
     with pytest.raises(ValueError, match="not an interior mesh"):
         read_interior_ply(tmp_path / "interior.ply", other)
+    import trimesh
+
+    (tmp_path / "garbage.ply").write_bytes(b"\x00garbage")
+    trimesh.PointCloud(iv).export(str(tmp_path / "points.ply"))
+    for bad in ("garbage.ply", "points.ply"):  # corrupt, or no faces: one ValueError, no AttributeError
+        with pytest.raises(ValueError):
+            read_interior_ply(tmp_path / bad, it)
 
 
 def test_carry_follows_a_similarity_of_the_head(setup):
