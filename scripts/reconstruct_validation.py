@@ -4,7 +4,9 @@ Synthetic photos: held-out face-model identities (FaceModel.sample_identity(seed
 expressions (seed 8001), procedural UV albedo textures, Mitsuba renders (640 px, fov 30 deg,
 64 spp, the head 3.0 units from the camera: 95-111 px between the eyes, above the pipeline's
 80 px bad-input limit in every view) under several lights and head poses, with and without
-background clutter, JPEG q88.
+background clutter, JPEG q88; with ICT's eyes and mouth interior (`synth.interior_truth`: iris,
+pupil, sclera, teeth, tongue; since 22 December -- before, the photos had holes there, which
+made dlib's eye points 1-2 % of the eye distance worse; `--no-interior` renders those).
 Each case is reconstructed by the same pipeline as the CLI (dlib landmarks included) and scored:
 
 - vertex error on the face region (ICT 'narrow', 6,706 vertices), mean distance in % of the 2.0
@@ -54,7 +56,7 @@ from mi_lego.reconstruct.landmark_fit import project, rodrigues, to_camera  # no
 from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LIGHT_FIRST_ITERS, face_mask, linear_to_srgb,  # noqa: E402
                                               srgb_to_linear)
 from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
-from mi_lego.reconstruct.synth import clutter, procedural_albedo, render_photo  # noqa: E402
+from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
 
 NARROW = 6706
 TARGETS = {"vertex_pct_1view": 1.0, "vertex_pct_3views": 0.7, "relit_psnr_db": 30.0, "landmark_pct_eye": 2.0}
@@ -169,9 +171,11 @@ def _load_photos(path: Path):
     return out
 
 
-def photos(c, cache, model, uvs, alb, ident, ex, work: Path, photo_cache: str, seed: int):
-    """Render (or load from ``photo_cache``) case ``c``'s photos: JPEG paths and SynthPhoto truths."""
-    pc = Path(photo_cache) / f"{c['name']}_{SIZE}_{seed}.npz" if photo_cache else None
+def photos(c, cache, model, uvs, alb, ident, ex, work: Path, photo_cache: str, seed: int, interior=None):
+    """Render (or load from ``photo_cache``) case ``c``'s photos: JPEG paths and SynthPhoto truths.
+    ``interior``: :func:`interior_truth`'s pair, or None (holes at the eyes and mouth)."""
+    tag = "_interior" if interior is not None else ""
+    pc = Path(photo_cache) / f"{c['name']}_{SIZE}_{seed}{tag}.npz" if photo_cache else None
     if pc is not None and pc.is_file():
         truths = _load_photos(pc)
     else:
@@ -179,7 +183,7 @@ def photos(c, cache, model, uvs, alb, ident, ex, work: Path, photo_cache: str, s
         for j, yaw in enumerate(c["views"]):
             bg = clutter(SIZE, 100 * c["face"] + j) if c["clutter"] else None
             truths.append(render_photo(cache, model, uvs, alb, ident, ex, yaw_deg=yaw, background=bg, dist=DIST,
-                                       size=SIZE, fov=FOV, seed=11 + j, **LIGHTS[c["light"]]))
+                                       size=SIZE, fov=FOV, seed=11 + j, interior=interior, **LIGHTS[c["light"]]))
         if pc is not None:
             pc.parent.mkdir(parents=True, exist_ok=True)
             _save_photos(pc, truths)
@@ -204,6 +208,8 @@ def main() -> int:
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--no-offsets", action="store_true", help="no learned dlib -> ICT landmark correction")
     ap.add_argument("--photo-cache", default="", help="folder to keep / reuse the rendered photos")
+    ap.add_argument("--no-interior", action="store_true",
+                    help="photos with holes at the eyes and mouth (the validation photos before 22 December)")
     ap.add_argument("--seed-identity", type=int, default=8000,
                     help="faces (identity seed; expressions seed + 1, albedo seed + k): 8000 is the validation "
                          "set, use other seeds to tune")
@@ -225,13 +231,18 @@ def main() -> int:
     det = LandmarkDetector()
     cache: dict = {}
     rows, figs = [], []
+    full = None  # the full face model, loaded once for the photos' interiors
     work = Path(tempfile.mkdtemp(prefix="recon_val_"))
     chosen = [c for c in cases(args.quick) if not args.cases or c["name"] in args.cases.split(",")]
     for c in chosen:
         k = c["face"]
         alb = procedural_albedo(model, uvs, S + k)
         ex = (exprs[k] * c["expr_scale"]).numpy()
-        paths, truths = photos(c, cache, model, uvs, alb, ids[k].numpy(), ex, work, args.photo_cache, S)
+        inner = None
+        if not args.no_interior:
+            inner = interior_truth(S + k, full)
+            full = inner[0]
+        paths, truths = photos(c, cache, model, uvs, alb, ids[k].numpy(), ex, work, args.photo_cache, S, inner)
         t0 = time.perf_counter()
         out = work / c["name"]
         row = {"case": c["name"], "views": c["views"], "clutter": c["clutter"], "light": LIGHTS[c["light"]],
@@ -312,6 +323,7 @@ def main() -> int:
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
+                        "photo_interior": not args.no_interior,
                         "light_first": bool(args.light_first)}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
@@ -349,7 +361,9 @@ def summarise(rows):
 def markdown(rec) -> str:
     L = ["# Reconstruction validation (synthetic photos, known truth)", "",
          "Written by `scripts/reconstruct_validation.py`; method and definitions in its docstring and in "
-         "docs/reconstruct.md. Photos: " + rec["settings"]["photo"] + f"; iterations {rec['settings']['iters']} "
+         "docs/reconstruct.md. Photos: " + rec["settings"]["photo"]
+         + (", with the eyes and mouth interior" if rec["settings"].get("photo_interior") else ", holes at the eyes and mouth")
+         + f"; iterations {rec['settings']['iters']} "
          f"(1 view) / {rec['settings']['iters_multi']} (3 views); learned dlib -> ICT landmark correction "
          f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
          f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}; total run {rec['time_s']:.0f} s on "

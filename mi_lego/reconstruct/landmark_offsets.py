@@ -12,7 +12,10 @@ frame, ``d`` (68, 3): the fit matches dlib's point ``k`` against the projection 
 :data:`TRAIN_ID_SEED`, expression seed :data:`TRAIN_EXPR_SEED`, albedo / clutter / light seeds
 derived from them), never the validation faces (seeds 8000 / 8001): render, run dlib, and fit
 ``d`` so that dlib's points are the projections of ``v_true[landmarks] + d`` through the true
-cameras. Regenerate with ``python -m mi_lego.reconstruct.landmark_offsets`` (about 10 minutes);
+cameras. The photos have ICT's eyes and mouth interior (:func:`.synth.interior_truth`; since 22
+December -- before, they had holes there, and dlib placed the eye points 1-2 % of the eye distance
+worse). Photos where dlib failed outright (:data:`MAX_DLIB_PCT`) are left out. Regenerate with
+``python -m mi_lego.reconstruct.landmark_offsets`` (3-10 minutes);
 the result is the generated module :data:`OFFSETS_FILE` (a ``.py`` file, so that it ships with the
 package without package-data rules).
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import pprint
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -31,6 +35,10 @@ import torch
 OFFSETS_FILE = Path(__file__).with_name("dlib_ict_offsets.py")
 TRAIN_ID_SEED, TRAIN_EXPR_SEED = 9100, 9101
 TRAIN_YAWS = (-25.0, -12.0, 0.0, 12.0, 25.0)
+#: A training photo whose dlib points are this far (RMS, % of the eye distance) from the truth before
+#: any correction is a detector failure (points on the wrong part of the face), not the definition
+#: gap the offsets model: it is left out (one of 40 photos on 22 December, at 78 %; the rest 5-17 %).
+MAX_DLIB_PCT = 30.0
 
 
 @lru_cache(maxsize=1)
@@ -44,13 +52,14 @@ def landmark_offsets() -> np.ndarray:
 
 
 def collect(model, uvs, n_faces: int = 8, yaws=TRAIN_YAWS, size: int = 640, fov: float = 30.0, detector=None,
-            log=print) -> list[dict]:
-    """Render training photos (face k, every yaw; random light, clutter on every other photo, JPEG q88), run
+            log=print, interior: bool = True) -> list[dict]:
+    """Render training photos (face k, every yaw; random light, clutter on every other photo, JPEG q88;
+    with ``interior`` the eyes and mouth interior of :func:`.synth.interior_truth`, else holes there), run
     dlib; per photo a dict with ``dlib`` (68, 2) px, ``lm_model`` (68, 3) true landmark vertices
     (model frame), ``rvec``, ``t`` (3,), ``f``, ``c`` (principal point), ``eye`` (true eye distance px)."""
     from .detect import LandmarkDetector, eye_distance
     from .image import Photo, ReconstructError
-    from .synth import clutter, procedural_albedo, render_photo
+    from .synth import clutter, interior_truth, procedural_albedo, render_photo
 
     det = detector or LandmarkDetector()
     ids = model.sample_identity(n_faces, TRAIN_ID_SEED)
@@ -58,8 +67,13 @@ def collect(model, uvs, n_faces: int = 8, yaws=TRAIN_YAWS, size: int = 640, fov:
     rng = np.random.default_rng(TRAIN_ID_SEED)
     cache: dict = {}
     out = []
+    full = None
     for k in range(n_faces):
         alb = procedural_albedo(model, uvs, TRAIN_ID_SEED + k)
+        inner = None
+        if interior:
+            inner = interior_truth(TRAIN_ID_SEED + k, full)
+            full = inner[0]
         ex = (exprs[k] * float(rng.uniform(0, 1))).numpy()
         for j, yaw in enumerate(yaws):
             sd = np.array([rng.uniform(-0.7, 0.7), rng.uniform(-0.8, -0.1), -1.0])
@@ -67,7 +81,7 @@ def collect(model, uvs, n_faces: int = 8, yaws=TRAIN_YAWS, size: int = 640, fov:
             ph = render_photo(cache, model, uvs, alb, ids[k].numpy(), ex, yaw_deg=yaw + rng.normal(0, 3),
                               pitch_deg=rng.normal(0, 4), size=size, fov=fov, background=bg,
                               sun_dir=tuple(sd / np.linalg.norm(sd)), sun=rng.uniform(1.6, 2.4),
-                              ambient=rng.uniform(0.35, 0.55), seed=int(rng.integers(1 << 20)))
+                              ambient=rng.uniform(0.35, 0.55), seed=int(rng.integers(1 << 20)), interior=inner)
             photo = Photo(path=Path(f"train_{k}_{j}"), rgb=ph.rgb)
             try:
                 d = det.detect(photo, min_eye_px=1.0)
@@ -151,7 +165,10 @@ def main() -> int:
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--faces", type=int, default=8)
-    ap.add_argument("--samples", default="runs/landmark_offsets/samples.npz", help="cache of the rendered samples")
+    ap.add_argument("--samples", default="runs/landmark_offsets/samples_interior.npz",
+                    help="cache of the rendered samples")
+    ap.add_argument("--no-interior", action="store_true",
+                    help="photos with holes at the eyes and mouth (the offsets shipped before 22 December)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     model = FaceModel("head")
@@ -160,24 +177,28 @@ def main() -> int:
     if cache.is_file():
         samples = _load_samples(cache)
     else:
-        samples = collect(model, uvs, n_faces=args.faces)
+        samples = collect(model, uvs, n_faces=args.faces, interior=not args.no_interior)
         cache.parent.mkdir(parents=True, exist_ok=True)
         _save_samples(cache, samples)
+    n_all = len(samples)
+    samples = [s for s in samples if rms_pct([s], np.zeros((68, 3))) <= MAX_DLIB_PCT]
     n_tr = int(math.ceil(0.75 * len(samples)))
     tr, te = samples[:n_tr], samples[n_tr:]
     d_tr = fit_offsets(tr)
-    stats = {"train_photos": len(tr), "heldout_photos": len(te),
+    stats = {"train_photos": len(tr), "heldout_photos": len(te), "detector_failures_left_out": n_all - len(samples),
              "heldout_rms_pct_eye_before": rms_pct(te, np.zeros((68, 3))), "heldout_rms_pct_eye_after": rms_pct(te, d_tr)}
     d = fit_offsets(samples)  # final: all photos
     stats.update(all_rms_pct_eye_before=rms_pct(samples, np.zeros((68, 3))), all_rms_pct_eye_after=rms_pct(samples, d))
     rec = {"offsets": np.round(d, 5).tolist(), "units": "normalised face-model frame (bbox diagonal 2.0)",
            "seeds": {"identity": TRAIN_ID_SEED, "expression": TRAIN_EXPR_SEED, "albedo": f"{TRAIN_ID_SEED}+k"},
            "photos": "640 px, fov 30 deg, 64 spp, JPEG q88, yaw " + str(list(TRAIN_YAWS)) + " +- 3 deg, pitch +- 4 deg, "
-           "clutter on every other photo", "stats": stats, "time_s": time.perf_counter() - t0}
+           "clutter on every other photo, " + ("holes at the eyes and mouth" if args.no_interior else
+                                               "eyes and mouth interior (synth.interior_truth)"),
+           "stats": stats, "time_s": time.perf_counter() - t0}
     body = {k: v for k, v in rec.items() if k != "offsets"}
     atomic_write_text(OFFSETS_FILE, '"""Generated by ``python -m mi_lego.reconstruct.landmark_offsets``: the learned dlib -> ICT '
                       'landmark offsets (68, 3), see :mod:`.landmark_offsets`."""\n\n'
-                      f"META = {body!r}\n\nOFFSETS = {json.dumps(rec['offsets'])}\n")
+                      f"META = {pprint.pformat(body, sort_dicts=False)}\n\nOFFSETS = {json.dumps(rec['offsets'])}\n")
     print(json.dumps(stats, indent=1))
     return 0
 

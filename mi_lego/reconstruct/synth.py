@@ -1,6 +1,8 @@
 """Synthetic photos with known truth (validation, tests): face-model faces with procedural UV
 albedo textures, rendered by Mitsuba (:class:`.scene.PhotoScene`) under a chosen pose, light and
-camera, optionally over background clutter, JPEG-compressed."""
+camera, optionally over background clutter, JPEG-compressed; optionally with the eyes and mouth
+interior (ICT's full-model eyeballs, teeth, gums / tongue, mouth socket; :func:`interior_truth`),
+without which the photos have holes where the eyes and the inner mouth are."""
 
 from __future__ import annotations
 
@@ -64,6 +66,39 @@ class SynthPhoto:
     linear: np.ndarray
 
 
+def interior_truth(seed: int, full=None):
+    """(full FaceModel, :class:`.interior.Interior` with a true ``albedo``) for :func:`render_photo`:
+    per-part base colours (:data:`.interior.DEFAULT_ALBEDO`) with a random iris colour (brown to
+    blue-grey, both eyes alike), a random sclera / teeth tint and per-vertex mottling. ``full``:
+    the ``full`` FaceModel, if already loaded."""
+    from ..face import FaceModel
+    from .interior import DEFAULT_ALBEDO, PART_NAMES, interior_topology
+
+    full = full if full is not None else FaceModel("full")
+    it = interior_topology(full.faces.numpy(), full.n_verts)
+    rng = np.random.default_rng(seed)
+    base = {n: np.asarray(DEFAULT_ALBEDO[n], np.float64) for n in PART_NAMES}
+    iris = np.array([0.10, 0.06, 0.04]) + rng.uniform(0, 1) * np.array([0.10, 0.14, 0.18])
+    base["iris_left"] = base["iris_right"] = iris
+    for n in ("sclera_left", "sclera_right", "teeth"):
+        base[n] = base[n] * rng.uniform(0.9, 1.1)
+    alb = np.stack([base[PART_NAMES[k]] for k in it.part])
+    # ICT's eyeballs are two nested spheres (sclera, iris) whose textures (transparent cornea, iris
+    # disc) engines read from UVs; here, by the angle from the eye's forward axis (+z: the neutral
+    # face looks down +z): iris within 30 deg (an iris of about 6 mm on a 12 mm eyeball), pupil 10
+    with torch.no_grad():
+        v = full(torch.zeros(1, full.n_identity))[0].numpy()[it.index].astype(np.float64)
+    for side in ("left", "right"):
+        eye = np.isin(it.part, [PART_NAMES.index(f"sclera_{side}"), PART_NAMES.index(f"iris_{side}")])
+        d = v - v[it.part == PART_NAMES.index(f"sclera_{side}")].mean(0)
+        a = np.degrees(np.arccos(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1, 1)))
+        alb[eye & (a < 30)] = iris
+        alb[eye & (a < 10)] = (0.02, 0.02, 0.02)
+    alb *= 1 + rng.normal(0, 0.04, alb.shape)
+    it.albedo = np.clip(alb, 0.02, 0.95).astype(np.float32)
+    return full, it
+
+
 def clutter(size: int, seed: int) -> np.ndarray:
     """A busy background (size, size, 3) linear: random rectangles, discs and noise."""
     rng = np.random.default_rng(seed)
@@ -85,18 +120,21 @@ def clutter(size: int, seed: int) -> np.ndarray:
 def render_photo(scene_cache: dict, model, uvsplit, albedo, identity, expression, *, yaw_deg=0.0, pitch_deg=0.0,
                  dist=3.0, fov=30.0, size=512, sun_dir=(0.4, -0.4, -1.0), sun=2.0, ambient=0.45,
                  background=None, jpeg_quality=88, spp=64, seed=0, verts_override=None,
-                 t_override=None) -> SynthPhoto:
-    """Render one synthetic photo (camera at the origin looking down -z, principal point centred)."""
+                 t_override=None, interior=None) -> SynthPhoto:
+    """Render one synthetic photo (camera at the origin looking down -z, principal point centred).
+    ``interior``: :func:`interior_truth`'s (full model, Interior), posed by the same identity and
+    expression and rendered with the face (not with ``verts_override``), or None (holes)."""
     from PIL import Image
 
     from .scene import PhotoScene
 
-    key = (size, fov)
+    key = (size, fov, interior is not None)
     if key not in scene_cache:
         uv = uvsplit.uv.copy()
         uv[:, 0] /= 2.0
         uv[:, 1] = 1.0 - uv[:, 1]
-        scene_cache[key] = PhotoScene(uvsplit.faces, uv, TEX_SHAPE, res=size, fov_x=fov, spp=spp)
+        scene_cache[key] = PhotoScene(uvsplit.faces, uv, TEX_SHAPE, res=size, fov_x=fov, spp=spp,
+                                      interior=None if interior is None else interior[1])
     sc = scene_cache[key]
     sc.set_sun(sun_dir)
     ident = torch.as_tensor(identity, dtype=torch.float32)
@@ -110,6 +148,12 @@ def render_photo(scene_cache: dict, model, uvsplit, albedo, identity, expression
         if t_override is not None:
             t = torch.as_tensor(t_override, dtype=torch.float32)
         vc = to_camera(v, rvec, t)
+        if interior is not None:
+            full, it = interior
+            if verts_override is not None:
+                raise ValueError("render_photo: an interior is posed from identity / expression, not verts_override")
+            v_in = full(ident[None], expr[None])[0][torch.as_tensor(it.index)]
+            sc.set_interior(to_camera(v_in, rvec, t).numpy(), it.albedo)
         n = vertex_normals(vc, model.faces)
         src = torch.as_tensor(uvsplit.source)
         amb = np.full(3, ambient, np.float32)

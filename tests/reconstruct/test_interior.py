@@ -1,6 +1,6 @@
 """Eyes and mouth interior (mi_lego/reconstruct/interior.py): topology cut from the full model, the
 closed-form albedo estimate against a Mitsuba render of known albedos, the hidden interior leaving
-the face render unchanged, the PLY round trip."""
+the face render unchanged, the PLY round trip, carrying, and the synthetic photos' eyes."""
 
 from __future__ import annotations
 
@@ -237,3 +237,25 @@ def test_stylized_reconstruction_carries_the_interior(tmp_path, setup):
         lm_shift = np.linalg.norm(head_sty[head.landmarks[list(lms)].numpy()].mean(0)
                                   - v_full[head.landmarks[list(lms)].numpy()].mean(0))
         assert abs(shift - lm_shift) < 0.5 * lm_shift + 0.01, side
+
+
+def test_synthetic_photo_has_eyes(setup):
+    """Validation photos with ``synth.interior_truth``: the eye openings show a dark iris / pupil
+    and a brighter sclera; without it they are holes onto the inside of the head, dark throughout."""
+    from skimage.draw import polygon
+
+    from mi_lego.reconstruct.synth import interior_truth, procedural_albedo, render_photo
+
+    full, head, uvs, _ = setup
+    inner = interior_truth(3, full)
+    alb = procedural_albedo(head, uvs, 3)
+    zero_id, zero_ex = np.zeros(head.n_identity, np.float32), np.zeros(head.n_expression, np.float32)
+    shots = [render_photo({}, head, uvs, alb, zero_id, zero_ex, size=256, spp=4, seed=0, interior=it)
+             for it in (None, inner)]
+    for lms in (range(36, 42), range(42, 48)):
+        p = shots[0].landmarks[list(lms)]
+        rr, cc = polygon(p[:, 1], p[:, 0], shots[0].mask.shape)
+        hole, eye = (np.percentile(sh.linear[rr, cc].mean(-1), [5, 90]) for sh in shots)
+        assert eye[0] < 0.05 and eye[1] > 0.2 and hole[1] < 0.5 * eye[1], (hole, eye)
+    with pytest.raises(ValueError, match="verts_override"):
+        render_photo({}, head, uvs, alb, zero_id, zero_ex, size=64, spp=1, verts_override=shots[0].verts, interior=inner)
