@@ -25,7 +25,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -75,16 +74,9 @@ def portrait(name: str, light_first: bool = True) -> dict:
     from PIL import Image
 
     from mi_lego.eval.dlib_id import DlibIdentity
-    from mi_lego.export.uv import ict_uvs
-    from mi_lego.face import FaceModel
     from mi_lego.io import atomic_write_text
-    from mi_lego.reconstruct.interior import interior_topology, read_interior_ply
-    from mi_lego.reconstruct.landmark_fit import Camera, to_camera
-    from mi_lego.reconstruct.photometric import TEX_SHAPE, make_crop, srgb_to_linear, vertex_normals
-    from mi_lego.reconstruct.pipeline import reconstruct, write_figure
-    from mi_lego.reconstruct.scene import PhotoScene
-
     from mi_lego.reconstruct.detect import MIN_EYE_PX
+    from mi_lego.reconstruct.pipeline import reconstruct, render_avatar, write_figure
 
     load, min_eye, source = PORTRAITS[name]
     tag = "" if light_first else "_plain"
@@ -97,37 +89,10 @@ def portrait(name: str, light_first: bool = True) -> dict:
     rec = reconstruct([tmp], out, min_eye_px=min_eye, progress=False, light_first=light_first)
     # the glTF avatar (about 16 MB: 53 morph targets of head and interior) is not kept in results/
     (out / "avatar.glb").unlink(missing_ok=True)
-    model = FaceModel("head")
-    uvs = ict_uvs(model.faces.numpy(), model.n_verts)
-    res = 320
-    lm = np.asarray(rec["detections"][0]["landmarks"])
-    crop, _ = make_crop(photo, lm, res)
-    c = rec["cameras"][0]
-    cam = Camera(np.array(c["rvec"]), np.array(c["t"]), c["focal_px"], *c["principal_point"], tuple(c["size"]))
-    fov, ppo, *_ = crop.camera_in_crop(cam, res)
-    uv = uvs.uv.copy()
-    uv[:, 0] /= 2
-    uv[:, 1] = 1 - uv[:, 1]
-    interior = interior_topology(FaceModel("full").faces.numpy(), 26719)
-    v_in, interior.albedo = read_interior_ply(out / "interior.ply", interior)
-    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=64, interior=interior)
-    L = rec["lighting"][0]
-    sc.set_sun(L["sun_direction_camera"])
-    rv, tv = (torch.tensor(c[k], dtype=torch.float32) for k in ("rvec", "t"))
-    alb = srgb_to_linear(np.asarray(Image.open(out / "albedo.png").convert("RGB")) / 255.0).astype(np.float32)
-    ident = torch.tensor(rec["identity"], dtype=torch.float32)
-    ex = torch.tensor([[rec["expression"][0][n] for n in model.expression_names]], dtype=torch.float32)
-    with torch.no_grad():
-        vc = to_camera(model(ident[None], ex)[0], rv, tv)
-        n = vertex_normals(vc, model.faces)
-        src = torch.as_tensor(uvs.source)
-        light = (np.array(L["ambient_rgb"], np.float32), np.array(L["sun_irradiance_rgb"], np.float32))
-        # the avatar as written (head + eyes and mouth interior), and the head alone (the mask that
-        # the photometric fit works on) for comparison
-        sc.set_interior(to_camera(torch.as_tensor(v_in, dtype=torch.float32), rv, tv).numpy(), interior.albedo)
-        img = sc.render_np(vc[src], n[src], torch.as_tensor(alb), *light, spp=64, seed=1)
-        sc.set_interior(None)
-        img_head = sc.render_np(vc[src], n[src], torch.as_tensor(alb), *light, spp=64, seed=1)
+    # the avatar as written (head + eyes and mouth interior), and the head alone (the mask that the
+    # photometric fit works on) for comparison
+    crop, _, img = render_avatar(out, rec, photo, res=320, spp=64)
+    _, _, img_head = render_avatar(out, rec, photo, res=320, spp=64, interior=False)
     ident_dlib = DlibIdentity()
     d_photo = ident_dlib.descriptor(photo, linear=False)
     d_crop = ident_dlib.descriptor(crop.srgb, linear=False)

@@ -19,7 +19,9 @@ Each case is reconstructed by the same pipeline as the CLI (dlib landmarks inclu
 - relighting under a novel light and camera (front, light from the lower right): PSNR and SSIM
   on the face mask, fitted mesh (rigidly aligned) + fitted albedo vs truth mesh + truth albedo;
 - landmark reprojection: the fitted model's 68 landmark vertices through the fitted camera vs
-  the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's.
+  the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's;
+- eyes and mouth (photos with the interior): photo PSNR inside the true eye and inner-mouth
+  outlines, the avatar (head + interior) against the head alone (:func:`eyes_mouth_scores`).
 
 The three views are reconstructed twice: with the CLI's defaults (a focal length and an expression
 per photo) and with ``--same-camera --same-expression``, which is how they were taken (one camera,
@@ -141,6 +143,32 @@ def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=2
     _, S = structural_similarity(sa, sb, channel_axis=-1, data_range=1.0, full=True)
     return {"psnr_db": float(10 * np.log10(1 / mse)), "psnr_gain_db": float(10 * np.log10(1 / mse_g)),
             "gain": gain, "ssim": float(S.mean(-1)[mask].mean()), "mask_px": int(mask.sum())}, (sa, sb, mask), tr
+
+
+def eyes_mouth_scores(folder: Path, rec: dict, truth, res: int = 320) -> dict:
+    """The eyes and mouth interior (pipeline step 5) against photo 1: PSNR (sRGB) inside the true
+    eye and inner-mouth outlines (landmarks 36-47, 60-67) of the photo's landmark crop, the avatar
+    (head + interior) and the head alone (holes there) rendered as the photo saw them."""
+    from skimage.draw import polygon
+
+    from mi_lego.reconstruct.pipeline import render_avatar
+
+    crop, _, img = render_avatar(folder, rec, truth.rgb, res=res, spp=32)
+    _, _, img_head = render_avatar(folder, rec, truth.rgb, res=res, spp=32, interior=False)
+    lm = (truth.landmarks - [crop.x0, crop.y0]) * crop.scale
+    m = np.zeros((res, res), bool)
+    for idx in (range(36, 42), range(42, 48), range(60, 68)):
+        p = lm[list(idx)]
+        rr, cc = polygon(p[:, 1], p[:, 0], (res, res))
+        m[rr, cc] = True
+    m &= crop.valid
+    ref = crop.srgb[m] / 255.0
+
+    def psnr(x):
+        return float(10 * np.log10(1 / max(((linear_to_srgb(x)[m] - ref) ** 2).mean(), 1e-12)))
+
+    return {"eyes_mouth_psnr_db": psnr(img), "eyes_mouth_psnr_db_head_only": psnr(img_head),
+            "eyes_mouth_px": int(m.sum())}
 
 
 def _save_photos(path: Path, truths) -> None:
@@ -306,6 +334,8 @@ def main() -> int:
         row["sun_angle_deg"] = float(np.degrees(np.arccos(np.clip(d_true @ d_fit, -1.0, 1.0))))
         row["sun_fit_rgb"], row["ambient_fit_rgb"] = lf["sun_irradiance_rgb"], lf["ambient_rgb"]
         row["sun_true"], row["ambient_true"] = lt["sun"], lt["ambient"]
+        if inner is not None:
+            row.update(eyes_mouth_scores(out, rec, truths[0]))
         rl, (sa, sb, m), truth_relit = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
         row["relit"] = rl
         # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
@@ -394,6 +424,14 @@ def markdown(rec) -> str:
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
                      f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
                      f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
+    if any("eyes_mouth_psnr_db" in r for r in rec["cases"]):
+        L += ["", "The eyes and mouth interior (reconstruct's step 5, coloured from the photo): photo PSNR (sRGB) "
+              "inside the true eye and inner-mouth outlines of photo 1, the avatar as written against the head "
+              "alone (holes there).", "", "| case | avatar dB | head alone dB | pixels |", "|---|---|---|---|"]
+        for r in rec["cases"]:
+            if "eyes_mouth_psnr_db" in r:
+                L.append(f"| {r['case']} | {r['eyes_mouth_psnr_db']:.1f} | {r['eyes_mouth_psnr_db_head_only']:.1f} | "
+                         f"{r['eyes_mouth_px']} |")
     s, t = rec["summary"], rec["targets"]
     yn = {True: "PASS", False: "FAIL"}
     L += ["", "## Against the targets", "",

@@ -37,7 +37,8 @@ TEX_SHAPE = (128, 256)
 #: against a heavily smoothed albedo at a 4x larger step, then the texture's optimiser restarts and
 #: the light direction is refined on the rendered loss halfway. Against the one-stage schedule on
 #: the validation faces: light closer to the truth, vertex error, landmarks and relit PSNR better;
-#: ID[dlib] of the avatar, astronaut 0.465 -> 0.449, Grace Hopper 0.411 -> 0.373; 1.5x the time (docs/reconstruct.md).
+#: ID[dlib] of the astronaut's avatar 0.464-0.465 -> 0.449-0.460 (Grace Hopper: within the run-to-run
+#: spread); 1.5x the time (docs/reconstruct.md).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
 #: of them warm up).

@@ -228,6 +228,57 @@ def fit_interior(model, uvs, fit, crops, res: int, spp: int = 32):
     return (interior, v_fit, v_neu, full), record, renders
 
 
+def render_avatar(folder, rec: dict, photo_rgb: np.ndarray, photo: int = 0, res: int = 320, spp: int = 64,
+                  interior: bool = True, seed: int = 1):
+    """Render the reconstruction written to ``folder`` (``rec``: its ``reconstruction.json``) as
+    photo ``photo`` saw it -- fitted shape, expression, camera, light and albedo -- in that photo's
+    landmark crop (:func:`.photometric.make_crop` of ``photo_rgb`` uint8 (H, W, 3)) at ``res`` px.
+    ``interior``: with the eyes and mouth interior (``interior.ply``; skipped when the folder has
+    none). Returns (Crop, its landmarks float (68, 2) crop px, the render float32 (res, res, 3) linear)."""
+    import torch
+    from PIL import Image
+
+    from ..export.uv import ict_uvs
+    from ..face import FaceModel
+    from .interior import interior_topology, read_interior_ply
+    from .landmark_fit import Camera, to_camera
+    from .photometric import TEX_SHAPE, make_crop, srgb_to_linear, vertex_normals
+    from .scene import PhotoScene
+
+    folder = Path(folder)
+    model = FaceModel("head")
+    uvs = ict_uvs(model.faces.numpy(), model.n_verts)
+    crop, lmc = make_crop(photo_rgb, np.asarray(rec["detections"][photo]["landmarks"]), res)
+    c = rec["cameras"][photo]
+    cam = Camera(np.array(c["rvec"]), np.array(c["t"]), c["focal_px"], *c["principal_point"], tuple(c["size"]))
+    fov, ppo, *_ = crop.camera_in_crop(cam, res)
+    uv = uvs.uv.copy()
+    uv[:, 0] /= 2
+    uv[:, 1] = 1 - uv[:, 1]
+    inner = full = None
+    if interior and (folder / "interior.ply").is_file():
+        full = FaceModel("full")
+        inner = interior_topology(full.faces.numpy(), full.n_verts)
+        _, inner.albedo = read_interior_ply(folder / "interior.ply", inner)
+    sc = PhotoScene(uvs.faces, uv, TEX_SHAPE, res=res, fov_x=fov, ppo=ppo, spp=spp, interior=inner)
+    light = rec["lighting"][photo]
+    sc.set_sun(light["sun_direction_camera"])
+    rv, tv = (torch.tensor(c[k], dtype=torch.float32) for k in ("rvec", "t"))
+    alb = srgb_to_linear(np.asarray(Image.open(folder / "albedo.png").convert("RGB")) / 255.0).astype(np.float32)
+    ident = torch.tensor(rec["identity"], dtype=torch.float32)
+    ex = torch.tensor([[rec["expression"][photo][n] for n in model.expression_names]], dtype=torch.float32)
+    with torch.no_grad():
+        vc = to_camera(model(ident[None], ex)[0], rv, tv)
+        n = vertex_normals(vc, model.faces)
+        src = torch.as_tensor(uvs.source)
+        if inner is not None:  # posed by this photo's expression (interior.ply holds photo 1's)
+            v_in = full(ident[None], ex)[0][torch.as_tensor(inner.index)]
+            sc.set_interior(to_camera(v_in, rv, tv).numpy(), inner.albedo)
+        img = sc.render_np(vc[src], n[src], torch.as_tensor(alb), np.array(light["ambient_rgb"], np.float32),
+                           np.array(light["sun_irradiance_rgb"], np.float32), spp=spp, seed=seed)
+    return crop, lmc, img
+
+
 def sun_in_face(cam, d_cam: np.ndarray) -> np.ndarray:
     """A camera-space direction in the face's own frame (undo the head rotation)."""
     import torch

@@ -58,6 +58,20 @@ def test_cli_reconstruct_writes_the_interior(tmp_path, capsys):
     v_neu, _ = read_interior_ply(out / "interior_neutral.ply", it)
     assert np.isfinite(v_fit).all() and 0 <= alb.min() and alb.max() <= 1
     assert np.abs(v_fit - v_neu).max() > 1e-3  # the smile moves the jaw and teeth
+    # render_avatar: the written reconstruction as the photo saw it; the interior fills the eyes
+    from skimage.draw import polygon
+
+    from mi_lego.reconstruct.pipeline import render_avatar
+
+    crop, lmc, img = render_avatar(out, rec, skimage_data.astronaut(), res=96, spp=4)
+    _, _, head_only = render_avatar(out, rec, skimage_data.astronaut(), res=96, spp=4, interior=False)
+    assert img.shape == (96, 96, 3) and np.isfinite(img).all() and crop.srgb.shape == (96, 96, 3)
+    eyes = np.zeros((96, 96), bool)
+    for idx in (range(36, 42), range(42, 48)):
+        rr, cc = polygon(lmc[list(idx), 1], lmc[list(idx), 0], eyes.shape)
+        eyes[rr, cc] = True
+    assert img[eyes].mean() > 2 * head_only[eyes].mean(), (img[eyes].mean(), head_only[eyes].mean())
+    assert np.abs(img - head_only)[~eyes].mean() < np.abs(img - head_only)[eyes].mean()
 
 
 def test_interior_is_skipped_without_the_full_model(tmp_path):
