@@ -255,7 +255,8 @@ def stylize(args) -> int:
 
     if is_reconstruction(args.target):  # a `mi-lego reconstruct` folder: keeps the person's albedo (UVs)
         r = stylize_photo(args.target, load_style(args.style), args.out, neutral=args.neutral)
-        print(f"stylize {args.target} with {r['style']}: wrote {r['mesh']} (+ albedo.png) and {r['render']} "
+        extra = " + stylized_interior.ply (eyes and mouth)" if r.get("interior") else ""
+        print(f"stylize {args.target} with {r['style']}: wrote {r['mesh']} (+ albedo.png{extra}) and {r['render']} "
               "(reconstruction | stylized, eval rig front camera, new light)")
         return 0
     model = FaceModel("head")
