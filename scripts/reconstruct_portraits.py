@@ -57,18 +57,20 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--photo", choices=[*PORTRAITS, "all"], default="all")
+    ap.add_argument("--smooth-fit", action="store_true",
+                    help="reconstruct(smooth_fit=True); writes results/reconstruct_NAME_smooth.json only")
     ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                     help="the light-first schedule (the default); --no-light-first: the one-stage schedule, "
                          "writes results/reconstruct_NAME_plain.json only")
     args = ap.parse_args()
     names = list(PORTRAITS) if args.photo == "all" else [args.photo]
     for name in names:
-        r = portrait(name, args.light_first)
+        r = portrait(name, args.light_first, args.smooth_fit)
         print(json.dumps({k: v for k, v in r.items() if k != "reconstruction"}, indent=1))
     return 0
 
 
-def portrait(name: str, light_first: bool = True) -> dict:
+def portrait(name: str, light_first: bool = True, smooth_fit: bool = False) -> dict:
     """Reconstruct portrait ``name`` and measure ID[dlib]; writes the files the docstring lists and
     returns the JSON record."""
     from PIL import Image
@@ -79,14 +81,14 @@ def portrait(name: str, light_first: bool = True) -> dict:
     from mi_lego.reconstruct.pipeline import reconstruct, render_avatar, write_figure
 
     load, min_eye, source = PORTRAITS[name]
-    tag = "" if light_first else "_plain"
+    tag = ("" if light_first else "_plain") + ("_smooth" if smooth_fit else "")
     photo = load()
     tmp = Path(tempfile.mkdtemp()) / f"{name}.png"
     Image.fromarray(photo).save(tmp)
     # the --no-light-first run keeps its number only (its meshes and textures would add 3 MB to results/)
     out = (Path(tempfile.mkdtemp()) if tag else REPO / "results") / f"reconstruct_{name}{tag}"
     min_eye = MIN_EYE_PX if min_eye is None else min_eye
-    rec = reconstruct([tmp], out, min_eye_px=min_eye, progress=False, light_first=light_first)
+    rec = reconstruct([tmp], out, min_eye_px=min_eye, progress=False, light_first=light_first, smooth_fit=smooth_fit)
     # the glTF avatar (about 16 MB: 53 morph targets of head and interior) is not kept in results/
     (out / "avatar.glb").unlink(missing_ok=True)
     # the avatar as written (head + eyes and mouth interior), and the head alone (the mask that the
@@ -111,8 +113,9 @@ def portrait(name: str, light_first: bool = True) -> dict:
                    "'head_only': the same without the interior (eye and mouth holes)",
          "render_face_found": d_render is not None, "threshold_same_person": 0.6, "target": 0.5,
          "pass": dist is not None and dist <= 0.5, "min_eye_px": min_eye, "eye_px": rec["detections"][0]["eye_px"],
-         "light_first": bool(light_first),
-         "script": f"scripts/reconstruct_portraits.py --photo {name}" + (" --no-light-first" if tag else ""),
+         "light_first": bool(light_first), "smooth_fit": bool(smooth_fit),
+         "script": f"scripts/reconstruct_portraits.py --photo {name}" + (" --no-light-first" if not light_first else "")
+                   + (" --smooth-fit" if smooth_fit else ""),
          "reconstruction": {k: rec[k] for k in ("metrics", "timings_s", "notes", "settings", "versions", "machine")}}
     atomic_write_text(REPO / "results" / f"reconstruct_{name}{tag}.json", json.dumps(r, indent=1))
     return r

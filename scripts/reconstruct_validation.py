@@ -233,6 +233,9 @@ def main() -> int:
     ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                     help="the light-first schedule (photometric.LIGHT_FIRST; reconstruct's default); "
                          "--no-light-first: the one-stage schedule")
+    ap.add_argument("--smooth-fit", action="store_true",
+                    help="reconstruct(smooth_fit=True): gauge, smoother fit, albedo polish, 256 px "
+                         "(writes results/reconstruct_validation_smooth.{md,json})")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--no-offsets", action="store_true", help="no learned dlib -> ICT landmark correction")
     ap.add_argument("--photo-cache", default="", help="folder to keep / reuse the rendered photos")
@@ -244,7 +247,8 @@ def main() -> int:
     ap.add_argument("--refine-kw", default="{}", help="JSON keyword arguments for photometric.refine (tuning)")
     args = ap.parse_args()
     if args.out is None:
-        args.out = str(REPO / "results" / ("reconstruct_validation" if args.light_first else "reconstruct_validation_plain"))
+        args.out = str(REPO / "results" / ("reconstruct_validation" + ("" if args.light_first else "_plain")
+                                           + ("_smooth" if args.smooth_fit else "")))
     if args.iters is None:
         args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
     if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
@@ -277,8 +281,10 @@ def main() -> int:
                "same": bool(c.get("same", False))}
         try:
             kw = json.loads(args.refine_kw)
+            # reconstruct's own arguments among the tuning keys
+            own = {k: kw.pop(k) for k in ("spp", "lm_iters") if k in kw}
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
-                              res=kw.pop("res", 160), progress=False, model=model, lm_offsets=not args.no_offsets,
+                              res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, same_camera=c.get("same", False),
                               same_expression=c.get("same", False), light_first=args.light_first)
         except Exception as e:  # report a failed case plainly, keep going
@@ -287,6 +293,7 @@ def main() -> int:
             print(c["name"], "FAILED", e, flush=True)
             continue
         row["time_s"] = time.perf_counter() - t0
+        row["res"] = rec["settings"]["res"]
         ident = torch.tensor(rec["identity"], dtype=torch.float32)
         exf = torch.tensor([[e[n] for n in model.expression_names] for e in rec["expression"]], dtype=torch.float32)
         with torch.no_grad():
@@ -340,7 +347,8 @@ def main() -> int:
         row["relit"] = rl
         # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
         for key, (v_, a_) in (("relit_true_albedo_psnr_db", (v_fit, alb)), ("relit_true_mesh_psnr_db", (v_true, alb_fit))):
-            row[key] = relight_scores(cache, model, uvs, v_true, alb, v_, a_, truth=truth_relit)[0]["psnr_db"]
+            sc = relight_scores(cache, model, uvs, v_true, alb, v_, a_, truth=truth_relit)[0]
+            row[key], row[key.replace("_db", "_gain_db")] = sc["psnr_db"], sc["psnr_gain_db"]
         row["photo_psnr_mask_db"] = [m_["psnr_mask_db"] for m_ in rec["metrics"]["photometric"]]
         rows.append(row)
         figs.append((c["name"], sa, sb))
@@ -349,7 +357,7 @@ def main() -> int:
     out = Path(args.out)
     rec = {"cases": rows, "summary": summary, "targets": TARGETS, "novel_light": NOVEL_LIGHT,
            "time_s": time.perf_counter() - t_all, "versions": package_versions(), "machine": machine_info(),
-           "settings": {"iters": args.iters, "iters_multi": args.iters_multi, "seed_identity": S,
+           "settings": {"iters": args.iters, "res": rows_res(rows), "smooth_fit": bool(args.smooth_fit), "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
@@ -366,6 +374,12 @@ def main() -> int:
     return 0
 
 
+def rows_res(rows) -> int | None:
+    """The photometric fit's render size the cases ran at (from their reconstruction records)."""
+    r = {x.get("res") for x in rows if "res" in x}
+    return r.pop() if len(r) == 1 else None
+
+
 def summarise(rows):
     ok = [r for r in rows if "error" not in r]
     one = [r for r in ok if len(r["views"]) == 1]
@@ -380,10 +394,12 @@ def summarise(rows):
         s["vertex_pct_3views_defaults_mean"] = float(np.mean([r["vertex_pct"] for r in three_default]))
     if ok:
         s["relit_psnr_db_mean"] = float(np.mean([r["relit"]["psnr_db"] for r in ok]))
+        s["relit_psnr_gain_db_mean"] = float(np.mean([r["relit"]["psnr_gain_db"] for r in ok]))
         s["landmark_pct_eye_mean"] = float(np.mean([r["landmark_pct_eye"] for r in ok]))
     s["pass"] = {"vertex_1view": s.get("vertex_pct_1view_mean", 1e9) <= TARGETS["vertex_pct_1view"],
                  "vertex_3views": s.get("vertex_pct_3views_mean", 1e9) <= TARGETS["vertex_pct_3views"],
                  "relit_psnr": s.get("relit_psnr_db_mean", -1) >= TARGETS["relit_psnr_db"],
+                 "relit_psnr_gain": s.get("relit_psnr_gain_db_mean", -1) >= TARGETS["relit_psnr_db"],
                  "landmarks": s.get("landmark_pct_eye_mean", 1e9) <= TARGETS["landmark_pct_eye"]}
     return s
 
@@ -396,7 +412,9 @@ def markdown(rec) -> str:
          + f"; iterations {rec['settings']['iters']} "
          f"(1 view) / {rec['settings']['iters_multi']} (3 views); learned dlib -> ICT landmark correction "
          f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
-         f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}; total run {rec['time_s']:.0f} s on "
+         f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}"
+         f"{'; smooth fit on (`--smooth-fit`: gauge, smoother albedo, polish)' if rec['settings'].get('smooth_fit') else ''}"
+         f"; fitting renders {rec['settings'].get('res') or 160} px; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",
          "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "
          "| relit PSNR dB (gain) | SSIM | landmarks % IOD | dlib vs truth % | f fit / true px | time s |",
@@ -413,14 +431,16 @@ def markdown(rec) -> str:
                  f"{r['time_s']:.0f} |")
     L += ["", "What limits relighting and the landmarks: the relit PSNR with one of the two fitted parts replaced "
           "by the truth, and the landmark reprojection split into the jaw contour (0-16) and the inner 51 points.", "",
-          "| case | relit PSNR dB | with the true albedo | with the true mesh | landmarks % IOD | contour | inner "
+          "| case | relit PSNR dB (gain) | with the true albedo | with the true mesh | landmarks % IOD | contour | inner "
           "| sun direction error deg | sun / ambient, fit (true) |",
           "|---|---|---|---|---|---|---|---|---|"]
     lum = lambda x: float(np.mean(x))  # noqa: E731
     for r in rec["cases"]:
         if "error" not in r and "relit_true_albedo_psnr_db" in r:
-            L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} | {r['relit_true_albedo_psnr_db']:.1f} | "
-                     f"{r['relit_true_mesh_psnr_db']:.1f} | {r['landmark_pct_eye']:.2f} | "
+            g = lambda k: f" ({r[k]:.1f})" if k in r else ""  # noqa: E731
+            L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} ({r['relit']['psnr_gain_db']:.1f}) | "
+                     f"{r['relit_true_albedo_psnr_db']:.1f}{g('relit_true_albedo_psnr_gain_db')} | "
+                     f"{r['relit_true_mesh_psnr_db']:.1f}{g('relit_true_mesh_psnr_gain_db')} | {r['landmark_pct_eye']:.2f} | "
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
                      f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
                      f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
@@ -443,6 +463,8 @@ def markdown(rec) -> str:
           f"{s.get('vertex_pct_3views_mean', float('nan')):.2f} % | {yn[s['pass']['vertex_3views']]} |",
           f"| relit PSNR >= {t['relit_psnr_db']} dB (mean of every case) | {s.get('relit_psnr_db_mean', float('nan')):.1f} dB | "
           f"{yn[s['pass']['relit_psnr']]} |",
+          f"| the same after one global gain (scale-invariant: one photo does not fix the albedo / light scale) | "
+          f"{s.get('relit_psnr_gain_db_mean', float('nan')):.1f} dB | {yn[s['pass'].get('relit_psnr_gain', False)]} |",
           f"| landmark reprojection <= {t['landmark_pct_eye']} % IOD (mean of every case) | {s.get('landmark_pct_eye_mean', float('nan')):.2f} % "
           f"| {yn[s['pass']['landmarks']]} |", ""]
     if s["failed_cases"]:

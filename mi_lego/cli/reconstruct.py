@@ -14,11 +14,15 @@ def register(sub) -> None:
     p.add_argument("--face", type=int, help="which face when a photo holds several (0 = largest; default: largest)")
     p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
                    help="refuse faces with fewer pixels between the eye centres")
-    p.add_argument("--res", type=int, default=160, help="render / crop size of the photometric fit (pixels)")
+    p.add_argument("--res", type=int, help="render / crop size of the photometric fit (pixels; default 160, 256 with --smooth-fit)")
     p.add_argument("--iters", type=int, help="photometric iterations (default 90; 60 with --no-light-first)")
     p.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                    help="fit the light against a smooth albedo first; --no-light-first: the earlier one-stage "
                         "schedule (1.5x faster, worse light, shape and landmarks; docs/reconstruct.md)")
+    p.add_argument("--smooth-fit", action="store_true",
+                   help="albedo / light gauge, a smoother albedo during the fit, then an albedo-only polish, 256 px "
+                        "(opt-in: better relighting up to the unknown scale on synthetic faces, mixed on real ones; "
+                        "docs/reconstruct.md)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",
@@ -35,14 +39,15 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..reconstruct import reconstruct
 
-    if args.res < 32 or (args.iters is not None and args.iters < 0) or args.lm_iters < 1 or args.spp < 1:
+    if (args.res is not None and args.res < 32) or (args.iters is not None and args.iters < 0) or args.lm_iters < 1 or args.spp < 1:
         from . import CLIError
 
         raise CLIError("--res must be >= 32, --iters >= 0, --lm-iters >= 1, --spp >= 1")
     r = reconstruct(args.photos, args.out, face=args.face, min_eye_px=args.min_eye_px, res=args.res,
                     iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet,
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
-                    same_expression=args.same_expression, light_first=args.light_first)
+                    same_expression=args.same_expression, light_first=args.light_first,
+                    smooth_fit=args.smooth_fit)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

@@ -40,6 +40,14 @@ TEX_SHAPE = (128, 256)
 #: ID[dlib] of the astronaut's avatar 0.464-0.465 -> 0.449-0.460 (Grace Hopper: within the run-to-run
 #: spread); 1.5x the time (docs/reconstruct.md).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
+#: ``reconstruct(smooth_fit=True)`` / ``--smooth-fit`` (22 December; opt-in): on top of the light-first
+#: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
+#: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
+#: Tuning faces (identity seed 8100): relit PSNR after one gain 28.3 -> 29.8 dB. Held out, mixed:
+#: validation faces 28.5 -> 29.0 dB after one gain but 27.3 -> 26.3 dB raw; Grace Hopper's ID[dlib]
+#: 0.373-0.395 -> 0.410; so not the default (docs/reconstruct.md).
+SMOOTH_FIT = {"gauge": True, "w_smooth": 80.0, "polish_iters": 20, "polish_smooth": 20.0}
+SMOOTH_FIT_RES = 256
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
 #: of them warm up).
 DEFAULT_ITERS, LIGHT_FIRST_ITERS = 60, 90
@@ -282,7 +290,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
-           dir_search_at: float = 0.0, progress=None, seed: int = 0) -> PhotoFit:
+           dir_search_at: float = 0.0, gauge: bool = False, polish_iters: int = 0, polish_smooth: float = 20.0,
+           progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -296,9 +305,15 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     weight multiplied (the light settles before the texture can take up the shading), after which
     the texture's Adam state is reset and the light's step becomes ``lr_light_after`` (None: unchanged);
     ``dir_search_at`` in (0, 1): at that fraction, refine each light direction by
-    :func:`search_direction` on the rendered loss (0: never). :data:`LIGHT_FIRST` switches the last
-    three on (``mi-lego reconstruct``'s default); measured on the tuning and validation faces
-    and the astronaut in docs/reconstruct.md."""
+    :func:`search_direction` on the rendered loss (0: never). ``gauge``: hold the mean ambient at
+    ``ambient0`` after every step (albedo x k under lights / k renders the same photo, so the scale is
+    not the photo's to decide; without the gauge the regularisers, which grow with the albedo squared,
+    drift it darker). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
+    and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
+    suits the light and the shape, and the polish gives back the photo's detail (0: none).
+    :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
+    search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
+    and validation faces and the portraits in docs/reconstruct.md."""
     from .scene import PhotoScene
 
     P = len(crops)
@@ -365,6 +380,15 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     opt = torch.optim.Adam(groups)
     light_group = opt.param_groups[1]  # its step changes after the warm-up
     W2 = TEX_SHAPE[1] // 2
+
+    def albedo_reg(ws: float) -> torch.Tensor:
+        """Smoothness (weight ``ws``), left-right symmetry and pull to the mean colour of ``tex``."""
+        dx = tex[:, 1:] - tex[:, :-1]
+        dy = tex[1:] - tex[:-1]
+        face_tile = tex[:, :W2]
+        return (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
+                + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
+
     history = []
     uv_px = np.clip(np.floor(uv * np.array([TEX_SHAPE[1], TEX_SHAPE[0]])).astype(int), 0,
                     [TEX_SHAPE[1] - 1, TEX_SHAPE[0] - 1])  # split vertex -> texel (x, y)
@@ -411,12 +435,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
             lm_loss = (lw * torch.sqrt(r2 + 4e-4)).sum() / lw.sum()
             total = total + (photo + w_lm * lm_loss) / P
-        dx = tex[:, 1:] - tex[:, :-1]
-        dy = tex[1:] - tex[:-1]
-        face_tile = tex[:, :W2]
         ws = w_smooth * (warm_smooth if warm else 1.0)  # light first, against a smooth albedo
-        reg = (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
-               + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
+        reg = albedo_reg(ws)
         if fit_shape:
             reg = reg + w_id * (ident ** 2).mean() + w_exp * expr.abs().mean()
         total = total + reg
@@ -425,10 +445,41 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         with torch.no_grad():
             expr.clamp_(0.0, 1.0)
             ident.clamp_(-4.0, 4.0)
+            if gauge:
+                # albedo x k with the lights / k renders the same photo: hold the mean ambient at its
+                # start, so the regularisers (which scale with the albedo squared) cannot lower
+                # themselves by darkening the albedo and brightening the light
+                k = float(amb.mean()) / float(ambient0)
+                if k > 0:
+                    amb.div_(k)
+                    sun.div_(k)
+                    tex.mul_(k)
             tex.clamp_(0.0, 1.0)
         history.append(float(total.detach()))
         if progress is not None:
             progress(1)
+
+    if polish_iters > 0:
+        with torch.no_grad():
+            verts = model(ident[None], expr).expand(P, -1, -1)
+            fixed = [posed(verts[p], p) for p in range(P)]
+            light = [(amb[p].clamp_min(0), sun[p].clamp_min(0)) for p in range(P)]
+        opt_tex = torch.optim.Adam([tex], lr=lr_tex)
+        for it in range(polish_iters):
+            opt_tex.zero_grad()
+            total = albedo_reg(polish_smooth)
+            for p in range(P):
+                vc, n = fixed[p]
+                img = scenes[p].render(vc[src], n[src], tex.clamp(0.0, 1.0), *light[p],
+                                       seed=seed * 100003 + (iters + it) * 31 + p)
+                total = total + photo_term(img, p) / P
+            total.backward()
+            opt_tex.step()
+            with torch.no_grad():
+                tex.clamp_(0.0, 1.0)
+            history.append(float(total.detach()))
+            if progress is not None:
+                progress(1)
 
     renders, metrics = [], []
     with torch.no_grad():

@@ -49,10 +49,16 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
     return photos, dets
 
 
+#: Render / crop size of the photometric fit (pixels); ``smooth_fit`` uses
+#: :data:`.photometric.SMOOTH_FIT_RES` unless ``res`` is given.
+DEFAULT_RES = 160
+
+
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
-                res: int = 160, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
+                res: int | None = None, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
-                same_camera: bool = False, same_expression: bool = False, light_first: bool = True) -> dict:
+                same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
+                smooth_fit: bool = False) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -62,7 +68,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     is photographed from several sides); by default each photo has its own of both.
     ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`, the default since
     22 December; ``refine_kw`` still overrides it); False: the one-stage schedule. ``iters``:
-    photometric iterations (default 90; 60 without ``light_first``)."""
+    photometric iterations (default 90; 60 without ``light_first``). ``smooth_fit``: add
+    :data:`.photometric.SMOOTH_FIT` (gauge, smoother albedo during the fit, albedo polish; 256 px unless
+    ``res`` is given); opt-in, measured in docs/reconstruct.md. ``res``: None for :data:`DEFAULT_RES`."""
     import torch
     from tqdm import tqdm
 
@@ -70,11 +78,13 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     from ..face import FaceModel
     from .landmark_fit import fit_landmarks
     from .landmark_offsets import landmark_offsets
-    from .photometric import DEFAULT_ITERS, LIGHT_FIRST, LIGHT_FIRST_ITERS, make_crop, refine
+    from .photometric import DEFAULT_ITERS, LIGHT_FIRST, LIGHT_FIRST_ITERS, SMOOTH_FIT, SMOOTH_FIT_RES, make_crop, refine
 
     if iters is None:
         iters = LIGHT_FIRST_ITERS if light_first else DEFAULT_ITERS
-    refine_kw = {**(LIGHT_FIRST if light_first else {}), **(refine_kw or {})}
+    if res is None:
+        res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
+    refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0
@@ -87,7 +97,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
     P = len(photos)
     offsets = landmark_offsets() if lm_offsets else None
-    bar = tqdm(total=lm_iters + iters, desc="reconstruct", unit="it", disable=not progress, leave=False)
+    bar = tqdm(total=lm_iters + iters + int(refine_kw.get("polish_iters", 0)), desc="reconstruct", unit="it", disable=not progress, leave=False)
     try:
         t1 = time.perf_counter()
         init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
@@ -157,7 +167,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
                      "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
-                     "same_expression": bool(same_expression), "light_first": bool(light_first)},
+                     "same_expression": bool(same_expression), "light_first": bool(light_first),
+                     "smooth_fit": bool(smooth_fit)},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph, "interior": t_in,
                       "total": time.perf_counter() - t0},
         "licence": LICENCE_NOTE,

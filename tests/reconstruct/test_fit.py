@@ -20,6 +20,20 @@ def setup():
     return m, ict_uvs(m.faces.numpy(), m.n_verts)
 
 
+def _front_scene(setup, res: int, spp: int):
+    """A PhotoScene of ICT's neutral head 3 units in front of the camera, lit from the upper left:
+    (scene, camera-space vertices (V, 3), the UV split's source indices)."""
+    from mi_lego.reconstruct.scene import PhotoScene
+
+    m, s = setup
+    uv = s.uv.copy()
+    uv[:, 0] /= 2
+    uv[:, 1] = 1 - uv[:, 1]
+    sc = PhotoScene(s.faces, uv, res=res, fov_x=22.0, spp=spp)
+    sc.set_sun(np.array([0.3, -0.6, -0.75]))
+    return sc, to_camera(m.neutral, torch.zeros(3), torch.tensor([0.0, 0.0, -3.0])), torch.as_tensor(s.source)
+
+
 def test_principal_point_convention(setup):
     """Landmark vertices projected with our pinhole land on the Mitsuba render's mesh coverage,
     with an off-centre principal point (the crop's)."""
@@ -228,8 +242,10 @@ def test_search_direction_recovers_light_from_render(setup):
 
 def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
     """One synthetic photo lit steeply from above (sun 2.2, ambient 0.4): the light-first schedule
-    (``photometric.LIGHT_FIRST``) ends with the sun's strength and direction closer to the truth
-    than the default schedule with the same number of steps (tiny renders, true landmarks)."""
+    (``photometric.LIGHT_FIRST``) ends with the sun / ambient ratio and the sun's direction closer to
+    the truth than the default schedule with the same number of steps (tiny renders, true landmarks).
+    The ratio, not the sun's strength: one photo does not fix the albedo / light scale, and the
+    light-first schedule's gauge holds the ambient at its start."""
     from mi_lego.reconstruct.photometric import LIGHT_FIRST, make_crop, refine
     from mi_lego.reconstruct.synth import procedural_albedo, render_photo
 
@@ -244,9 +260,106 @@ def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
     crop = make_crop(shot.rgb, lm, 64)[0]
     fits = {name: refine(m, s, [crop], [lm], init, res=64, iters=24, spp=2, **kw)
             for name, kw in (("default", {}), ("light_first", LIGHT_FIRST))}
-    err = {k: abs(float(f.sun[0].mean()) - 2.2) for k, f in fits.items()}
+    err = {k: abs(float(f.sun[0].mean() / f.ambient[0].mean()) / 5.5 - 1) for k, f in fits.items()}
     ang = {k: math.degrees(math.acos(np.clip(f.sun_dir_cam[0] @ sun_dir / np.linalg.norm(sun_dir), -1, 1)))
            for k, f in fits.items()}
     assert err["light_first"] < err["default"], (err, ang)
     assert ang["light_first"] <= ang["default"] + 0.5, (err, ang)
     assert all(np.isfinite(f.history).all() for f in fits.values())
+
+
+def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
+    """What ``refine(gauge=True)`` relies on: albedo x k under lights / k renders the same image
+    (up to float rounding); and with the gauge on, the fit ends with the mean ambient at its start."""
+    from mi_lego.reconstruct.photometric import make_crop, refine, vertex_normals
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    sc, v, src = _front_scene(setup, 40, 4)
+    n = vertex_normals(v, m.faces)
+    tex = torch.rand(128, 256, 3, generator=torch.Generator().manual_seed(0)) * 0.5 + 0.2
+    amb, sun = torch.tensor([0.4, 0.45, 0.5]), torch.full((3,), 2.0)
+    a = sc.render_np(v[src], n[src], tex, amb, sun, seed=3)
+    b = sc.render_np(v[src], n[src], tex * 1.6, amb / 1.6, sun / 1.6, seed=3)
+    from scipy.ndimage import binary_erosion
+
+    # off the face (background, the eye holes) a pixel sees the ambient light itself, not albedo x light
+    face = binary_erosion(sc.mask_np(v[src], spp=16) == 1, iterations=2)
+    assert face.sum() > 100 and a[face].max() > 0.1
+    np.testing.assert_allclose(b[face], a[face], rtol=1e-4, atol=1e-6)
+
+    ident = m.sample_identity(1, 8004)[0].numpy()
+    shot = render_photo({}, m, s, procedural_albedo(m, s, 5), ident, np.zeros(m.n_expression, np.float32),
+                        size=192, spp=4, seed=0, sun=2.2, ambient=0.4)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(192, 192)], iters=60)
+    crop = make_crop(shot.rgb, lm, 40)[0]
+    fit = refine(m, s, [crop], [lm], init, res=40, iters=6, spp=1, gauge=True, ambient0=0.45, lr_light=0.08)
+    assert abs(float(fit.ambient.mean()) - 0.45) < 1e-5
+    assert np.isfinite(fit.history).all() and fit.sun.min() > 0
+
+
+def test_scene_backward_only_for_the_inputs_asked(setup):
+    """PhotoScene's torch op differentiates only what needs a gradient (the albedo polish holds the
+    geometry): the texture's gradient equals the one of a pass that differentiates everything."""
+    from mi_lego.reconstruct.photometric import vertex_normals
+
+    m, _ = setup
+    sc, v, src = _front_scene(setup, 32, 2)
+    n = vertex_normals(v, m.faces)
+    amb, sun = torch.full((3,), 0.4), torch.full((3,), 2.0)
+    w = torch.rand(32, 32, 3, generator=torch.Generator().manual_seed(1))
+    grads = []
+    for geometry in (True, False):
+        tex = torch.full((128, 256, 3), 0.5, requires_grad=True)
+        pos, nrm = v[src].clone().requires_grad_(geometry), n[src].clone().requires_grad_(geometry)
+        (sc.render(pos, nrm, tex, amb, sun, seed=4) * w).sum().backward()
+        assert (pos.grad is not None) == geometry
+        grads.append(tex.grad)
+    assert grads[0].abs().max() > 0
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-4, atol=1e-6)
+
+
+def test_albedo_polish_runs_after_the_fit(setup):
+    """``refine(polish_iters=k)``: k more steps of the albedo alone after a fit against a very smooth
+    albedo; they bring the render closer to the photo (photo PSNR on the face mask)."""
+    from mi_lego.reconstruct.photometric import make_crop, refine
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    ident = m.sample_identity(1, 8005)[0].numpy()
+    shot = render_photo({}, m, s, procedural_albedo(m, s, 6), ident, np.zeros(m.n_expression, np.float32),
+                        size=192, spp=4, seed=0)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(192, 192)], iters=60)
+    crop = make_crop(shot.rgb, lm, 48)[0]
+    kw = dict(res=48, iters=3, spp=2, w_smooth=2000.0, polish_smooth=2.0)
+    plain = refine(m, s, [crop], [lm], init, **kw)
+    fit = refine(m, s, [crop], [lm], init, polish_iters=10, **kw)
+    assert len(fit.history) == 13 and np.isfinite(fit.history).all()
+    gain = fit.metrics[0]["psnr_mask_db"] - plain.metrics[0]["psnr_mask_db"]
+    assert gain > 1.0, gain
+
+
+def test_scene_fused_backward_matches_mitsubas(setup, monkeypatch):
+    """PhotoScene's backward goes through the renderer's fused adjoint: texture, ambient and sun
+    gradients equal those of Mitsuba's own ``render_backward`` (same continuous samples); the
+    vertex gradient (its silhouette term shades other random samples) points the same way."""
+    import mi_lego.reconstruct.scene as scene_mod
+    from mi_lego.reconstruct.photometric import vertex_normals
+
+    m, _ = setup
+    sc, v0, src = _front_scene(setup, 48, 4)
+    w = torch.rand(48, 48, 3, generator=torch.Generator().manual_seed(2))
+    out = {}
+    for fused in (False, True):
+        monkeypatch.setattr(scene_mod, "USE_FUSED", fused)
+        v = v0.clone().requires_grad_(True)
+        tex = torch.full((128, 256, 3), 0.5, requires_grad=True)
+        amb, sun = torch.full((3,), 0.4, requires_grad=True), torch.full((3,), 2.0, requires_grad=True)
+        (sc.render(v[src], vertex_normals(v, m.faces)[src], tex, amb, sun, seed=9) * w).sum().backward()
+        out[fused] = (v.grad.flatten(), tex.grad, amb.grad, sun.grad)
+    for a, b in zip(out[False][1:], out[True][1:]):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    cos = torch.nn.functional.cosine_similarity(out[False][0], out[True][0], dim=0)
+    assert cos > 0.9, cos
