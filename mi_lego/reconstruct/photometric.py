@@ -44,8 +44,8 @@ LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "di
 #: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
 #: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
 #: Tuning faces (identity seed 8100): relit PSNR after one gain 28.3 -> 29.8 dB. Held out, mixed:
-#: validation faces 28.5 -> 29.0 dB after one gain but 27.3 -> 26.3 dB raw; Grace Hopper's ID[dlib]
-#: 0.373-0.395 -> 0.410; so not the default (docs/reconstruct.md).
+#: validation faces 28.4 -> 29.0 dB after one gain but 27.3 -> 26.3 dB raw; Grace Hopper's ID[dlib]
+#: 0.391 -> 0.410 (0.373-0.395 over the default's runs); so not the default (docs/reconstruct.md).
 SMOOTH_FIT = {"gauge": True, "w_smooth": 80.0, "polish_iters": 20, "polish_smooth": 20.0}
 SMOOTH_FIT_RES = 256
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
