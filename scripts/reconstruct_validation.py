@@ -54,9 +54,9 @@ from mi_lego.export.uv import ict_uvs  # noqa: E402
 from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E402
-from mi_lego.reconstruct.landmark_fit import project, rodrigues, to_camera  # noqa: E402
-from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LIGHT_FIRST_ITERS, face_mask, linear_to_srgb,  # noqa: E402
-                                              srgb_to_linear)
+from mi_lego.reconstruct.landmark_fit import EXPRESSION_PRIOR, project, rodrigues, to_camera  # noqa: E402
+from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
+                                              linear_to_srgb, srgb_to_linear)
 from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
 
@@ -244,7 +244,10 @@ def main() -> int:
     ap.add_argument("--seed-identity", type=int, default=8000,
                     help="faces (identity seed; expressions seed + 1, albedo seed + k): 8000 is the validation "
                          "set, use other seeds to tune")
-    ap.add_argument("--refine-kw", default="{}", help="JSON keyword arguments for photometric.refine (tuning)")
+    ap.add_argument("--refine-kw", default="{}",
+                    help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
+                         "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze' and "
+                         "'res' to reconstruct")
     args = ap.parse_args()
     if args.out is None:
         args.out = str(REPO / "results" / ("reconstruct_validation" + ("" if args.light_first else "_plain")
@@ -282,10 +285,11 @@ def main() -> int:
         try:
             kw = json.loads(args.refine_kw)
             # reconstruct's own arguments among the tuning keys
-            own = {k: kw.pop(k) for k in ("spp", "lm_iters") if k in kw}
+            own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze") if k in kw}
+            lm_kw = {k[3:]: kw.pop(k) for k in list(kw) if k.startswith("lm_")}  # fit_landmarks' own
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
-                              refine_kw=kw, same_camera=c.get("same", False),
+                              refine_kw=kw, lm_kw=lm_kw, same_camera=c.get("same", False),
                               same_expression=c.get("same", False), light_first=args.light_first)
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
@@ -362,7 +366,10 @@ def main() -> int:
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
-                        "light_first": bool(args.light_first)}}
+                        "light_first": bool(args.light_first),
+                        # the library defaults these runs used (refine_kw overrides them)
+                        "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
+                                     "freeze_gaze": True}}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
     if figs:
@@ -414,7 +421,9 @@ def markdown(rec) -> str:
          f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
          f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}"
          f"{'; smooth fit on (`--smooth-fit`: gauge, smoother albedo, polish)' if rec['settings'].get('smooth_fit') else ''}"
-         f"; fitting renders {rec['settings'].get('res') or 160} px; total run {rec['time_s']:.0f} s on "
+         + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, gaze "
+            f"{'held at 0' if d['freeze_gaze'] else 'fitted'}" if (d := rec["settings"].get("defaults")) else "")
+         + f"; fitting renders {rec['settings'].get('res') or 160} px; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",
          "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "
          "| relit PSNR dB (gain) | SSIM | landmarks % IOD | dlib vs truth % | f fit / true px | time s |",

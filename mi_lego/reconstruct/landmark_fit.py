@@ -21,6 +21,15 @@ import torch
 
 #: Per-landmark weights: the contour 0-16 (chin 8 a little more) is down-weighted.
 CONTOUR, CONTOUR_WEIGHT, CHIN_WEIGHT = list(range(17)), 0.3, 0.6
+#: Weight of the L1 expression prior (landmark fit and photometric refinement). 2e-3 until the
+#: evening of 22 December: the fits then spread dlib's noise over many expression shapes (tuning
+#: faces, identity seed 8100: 'eyeLookUp_L' 0.94 on a neutral face; expression error 0.077 from one
+#: photo); 0.03 takes that to 0.015, the landmark reprojection from 2.96 to 2.80 % of the eye
+#: distance and, from three views, the vertex error from 0.53 to 0.45 % (docs/reconstruct.md).
+EXPRESSION_PRIOR = 0.03
+#: Expression shapes the fits hold at 0 by default: gaze, which neither the 68 landmarks nor the
+#: photometric mask (the eyes are cut out of it) can see.
+GAZE_PREFIX = "eyeLook"
 #: Focal-length prior: f ~ FOCAL_PRIOR x max(W, H) (about a 37 deg horizontal field of view on
 #: a square photo), log-sd FOCAL_LOG_SD.
 FOCAL_PRIOR, FOCAL_LOG_SD = 1.5, 0.35
@@ -31,6 +40,11 @@ def landmark_weights() -> torch.Tensor:
     w[CONTOUR] = CONTOUR_WEIGHT
     w[8] = CHIN_WEIGHT
     return w
+
+
+def gaze_indices(expression_names) -> tuple[int, ...]:
+    """Indices of the gaze shapes (names starting with :data:`GAZE_PREFIX`) among ``expression_names``."""
+    return tuple(i for i, n in enumerate(expression_names) if n.startswith(GAZE_PREFIX))
 
 
 def rodrigues(rvec: torch.Tensor) -> torch.Tensor:
@@ -93,15 +107,19 @@ def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
 
 
 def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int]], *, iters: int = 400,
-                  w_id: float = 2e-3, w_exp: float = 2e-3, share_expression: bool = False,
+                  w_id: float = 2e-3, w_exp: float | None = None, share_expression: bool = False,
                   focal: float | None = None, share_focal: bool = False, offsets: np.ndarray | None = None,
-                  progress=None) -> LandmarkFit:
+                  frozen_expr=(), progress=None) -> LandmarkFit:
     """Fit ``model`` (a :class:`mi_lego.face.FaceModel`) to 68-point ``landmarks`` (P arrays (68, 2),
     pixels) of P photos of one person (sizes (W, H)). One identity; expression, pose and focal
     length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels;
     ``share_focal``: one focal length for every photo, which needs photos of one size: one camera).
     ``offsets`` (68, 3) model units: added to the landmark vertices before projection (the dlib /
-    ICT definition gap, :mod:`.landmark_offsets`); the reported RMS is against the offset points."""
+    ICT definition gap, :mod:`.landmark_offsets`); the reported RMS is against the offset points.
+    ``w_exp``: the L1 expression prior's weight (None: :data:`EXPRESSION_PRIOR`); ``frozen_expr``:
+    expression indices held at 0 (e.g. :func:`gaze_indices`, which 68 landmarks do not see)."""
+    if w_exp is None:
+        w_exp = EXPRESSION_PRIOR
     P = len(landmarks)
     if share_focal and len(set(map(tuple, sizes))) > 1:
         raise ValueError(f"share_focal needs photos of one size (one camera); got sizes {sorted(set(map(tuple, sizes)))}")
@@ -163,6 +181,7 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
         opt.step()
         with torch.no_grad():
             expr.clamp_(0.0, 1.0)
+            expr[:, list(frozen_expr)] = 0.0
             ident.clamp_(-4.0, 4.0)
         if progress is not None:
             progress(1)

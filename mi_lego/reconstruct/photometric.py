@@ -48,6 +48,13 @@ LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "di
 #: 0.391 -> 0.410 (0.373-0.395 over the default's runs); so not the default (docs/reconstruct.md).
 SMOOTH_FIT = {"gauge": True, "w_smooth": 80.0, "polish_iters": 20, "polish_smooth": 20.0}
 SMOOTH_FIT_RES = 256
+#: Weight of the landmark term in the photometric fit (0.15 from 17 to 22 December). With the
+#: stronger expression prior (:data:`.landmark_fit.EXPRESSION_PRIOR`) the photo can be trusted more
+#: than dlib: on the tuning faces (identity seed 8100) 0.15 -> 0.05 took the landmark reprojection
+#: from 2.80 to 2.53 % of the eye distance (dlib's own points on tuning face 0 are rolled 2.4 deg
+#: against the truth; the photo pulls the fit back) and, from three views, the vertex error from
+#: 0.41 to 0.39 %; 0.02 was as good on the synthetic faces but a little worse on both portraits.
+LANDMARK_WEIGHT = 0.05
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
 #: of them warm up).
 DEFAULT_ITERS, LIGHT_FIRST_ITERS = 60, 90
@@ -285,13 +292,13 @@ class PhotoFit:
 
 
 def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
-           iters: int = DEFAULT_ITERS, spp: int = 8, w_lm: float = 0.15, w_id: float = 2e-3, w_exp: float = 2e-3,
+           iters: int = DEFAULT_ITERS, spp: int = 8, w_lm: float = LANDMARK_WEIGHT, w_id: float = 2e-3, w_exp: float | None = None,
            w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float = 0.0, gauge: bool = False, polish_iters: int = 0, polish_smooth: float = 20.0,
-           progress=None, seed: int = 0) -> PhotoFit:
+           frozen_expr=(), progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -311,11 +318,16 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     drift it darker). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
     and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none).
+    ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
+    expression indices held at 0 (``reconstruct`` passes the gaze shapes).
     :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
     search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
     and validation faces and the portraits in docs/reconstruct.md."""
+    from .landmark_fit import EXPRESSION_PRIOR
     from .scene import PhotoScene
 
+    if w_exp is None:
+        w_exp = EXPRESSION_PRIOR
     P = len(crops)
     src = torch.as_tensor(uvsplit.source)
     faces_t = model.faces
@@ -444,6 +456,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         opt.step()
         with torch.no_grad():
             expr.clamp_(0.0, 1.0)
+            expr[:, list(frozen_expr)] = 0.0
             ident.clamp_(-4.0, 4.0)
             if gauge:
                 # albedo x k with the lights / k renders the same photo: hold the mean ambient at its

@@ -144,7 +144,9 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
     sppp = integ.override_spp(integ.sppp, spp, sampler_spp)
 
     # -- primarily visible silhouettes (PSIntegrator.render_primarily_visible_silhouette) --
-    silhouette = sppp > 0 and len(scene.silhouette_shapes()) > 0
+    # no silhouette shape with a differentiable parameter (e.g. only the texture needs a gradient):
+    # the boundary term is exactly zero, so skip its sampling and its five rays per sample
+    silhouette = sppp > 0 and any(s.parameters_grad_enabled() for s in scene.silhouette_shapes())
     if silhouette:
         with dr.suspend_grad():
             integ.proj_detail.init_primarily_visible_silhouette(scene, sensor)

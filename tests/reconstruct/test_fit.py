@@ -73,6 +73,28 @@ def test_landmark_fit_recovers_pose_and_focal(setup):
     assert abs(r.cameras[0].rvec[1] - 0.3) < 0.08
 
 
+def test_expression_prior_keeps_detector_noise_out_of_a_neutral_face(setup):
+    """Landmarks of a neutral face with detector-like noise (2 % of the eye distance): the default
+    expression prior (:data:`EXPRESSION_PRIOR`) explains far less of the noise with expressions
+    than the old weight 2e-3, and the gaze shapes, when frozen, stay exactly 0."""
+    from mi_lego.reconstruct.landmark_fit import EXPRESSION_PRIOR, gaze_indices
+
+    m, _ = setup
+    gaze = gaze_indices(m.expression_names)
+    assert len(gaze) == 8 and all(m.expression_names[i].startswith("eyeLook") for i in gaze)
+    with torch.no_grad():
+        v = m(m.sample_identity(1, 8002)[0][None])[0]
+        lm = project(to_camera(v[m.landmarks], torch.zeros(3), torch.tensor([0.0, 0.0, -3.0])), 1000.0, 256, 256).double().numpy()
+    eye = float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0)))
+    lm = lm + np.random.default_rng(3).normal(0, 0.02 * eye / math.sqrt(2), lm.shape)
+    old = fit_landmarks(m, [lm], [(512, 512)], iters=200, w_exp=2e-3)
+    new = fit_landmarks(m, [lm], [(512, 512)], iters=200, frozen_expr=gaze)
+    assert EXPRESSION_PRIOR > 2e-3
+    assert new.expression.sum() < 0.4 * old.expression.sum(), (new.expression.sum(), old.expression.sum())
+    assert np.all(new.expression[:, list(gaze)] == 0)
+    assert old.expression[:, list(gaze)].max() > 0  # without freezing, the noise reaches the gaze shapes
+
+
 def test_offsets_recovered_and_used_by_the_fit(setup):
     """A known per-landmark offset is recovered by ``fit_offsets`` from exact projections through
     several poses, and a landmark fit given that offset reprojects the offset points exactly."""
@@ -301,7 +323,8 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
 
 def test_scene_backward_only_for_the_inputs_asked(setup):
     """PhotoScene's torch op differentiates only what needs a gradient (the albedo polish holds the
-    geometry): the texture's gradient equals the one of a pass that differentiates everything."""
+    geometry): the texture's gradient equals the one of a pass that differentiates everything, and
+    with the geometry held the backward samples no silhouettes (their term is zero then)."""
     from mi_lego.reconstruct.photometric import vertex_normals
 
     m, _ = setup
@@ -309,13 +332,27 @@ def test_scene_backward_only_for_the_inputs_asked(setup):
     n = vertex_normals(v, m.faces)
     amb, sun = torch.full((3,), 0.4), torch.full((3,), 2.0)
     w = torch.rand(32, 32, 3, generator=torch.Generator().manual_seed(1))
-    grads = []
-    for geometry in (True, False):
-        tex = torch.full((128, 256, 3), 0.5, requires_grad=True)
-        pos, nrm = v[src].clone().requires_grad_(geometry), n[src].clone().requires_grad_(geometry)
-        (sc.render(pos, nrm, tex, amb, sun, seed=4) * w).sum().backward()
-        assert (pos.grad is not None) == geometry
-        grads.append(tex.grad)
+    detail = sc.integrator.proj_detail
+    sample, calls = detail.sample_primarily_visible_silhouette, []
+
+    def counted(*a, **k):
+        calls.append(1)
+        return sample(*a, **k)
+
+    detail.sample_primarily_visible_silhouette = counted
+    grads, sampled = [], []
+    try:
+        for geometry in (True, False):
+            tex = torch.full((128, 256, 3), 0.5, requires_grad=True)
+            pos, nrm = v[src].clone().requires_grad_(geometry), n[src].clone().requires_grad_(geometry)
+            calls.clear()
+            (sc.render(pos, nrm, tex, amb, sun, seed=4) * w).sum().backward()
+            assert (pos.grad is not None) == geometry
+            grads.append(tex.grad)
+            sampled.append(len(calls))
+    finally:
+        del detail.sample_primarily_visible_silhouette
+    assert sampled[0] > 0 and sampled[1] == 0, sampled
     assert grads[0].abs().max() > 0
     torch.testing.assert_close(grads[1], grads[0], rtol=1e-4, atol=1e-6)
 
