@@ -37,6 +37,7 @@ reuse the rendered photos between runs).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import sys
@@ -369,7 +370,7 @@ def main() -> int:
                         "light_first": bool(args.light_first),
                         # the library defaults these runs used (refine_kw overrides them)
                         "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
-                                     "freeze_gaze": True}}}
+                                     "freeze_gaze": inspect.signature(reconstruct).parameters["freeze_gaze"].default}}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
     if figs:
