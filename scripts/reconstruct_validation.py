@@ -229,8 +229,8 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", help="output stem (default results/reconstruct_validation; "
                                   "results/reconstruct_validation_plain with --no-light-first)")
-    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 90; 60 with --no-light-first)")
-    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 40 / 60)")
+    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 180; 60 with --no-light-first)")
+    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 120 / 40)")
     ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                     help="the light-first schedule (photometric.LIGHT_FIRST; reconstruct's default); "
                          "--no-light-first: the one-stage schedule")
@@ -247,7 +247,8 @@ def main() -> int:
                          "set, use other seeds to tune")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
-                         "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze' and "
+                         "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
+                         "'slide_contour' and "
                          "'res' to reconstruct")
     args = ap.parse_args()
     if args.out is None:
@@ -286,7 +287,7 @@ def main() -> int:
         try:
             kw = json.loads(args.refine_kw)
             # reconstruct's own arguments among the tuning keys
-            own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze") if k in kw}
+            own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze", "slide_contour") if k in kw}
             lm_kw = {k[3:]: kw.pop(k) for k in list(kw) if k.startswith("lm_")}  # fit_landmarks' own
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
@@ -370,7 +371,8 @@ def main() -> int:
                         "light_first": bool(args.light_first),
                         # the library defaults these runs used (refine_kw overrides them)
                         "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
-                                     "freeze_gaze": inspect.signature(reconstruct).parameters["freeze_gaze"].default}}}
+                                     **{k: inspect.signature(reconstruct).parameters[k].default
+                                        for k in ("freeze_gaze", "slide_contour")}}}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
     if figs:
@@ -423,7 +425,9 @@ def markdown(rec) -> str:
          f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}"
          f"{'; smooth fit on (`--smooth-fit`: gauge, smoother albedo, polish)' if rec['settings'].get('smooth_fit') else ''}"
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, gaze "
-            f"{'held at 0' if d['freeze_gaze'] else 'fitted'}" if (d := rec["settings"].get("defaults")) else "")
+            f"{'held at 0' if d['freeze_gaze'] else 'fitted'}"
+            + (f", jaw contour {'sliding' if d['slide_contour'] else 'on fixed vertices'}" if "slide_contour" in d else "")
+            if (d := rec["settings"].get("defaults")) else "")
          + f"; fitting renders {rec['settings'].get('res') or 160} px; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",
          "| case | views | clutter | vertex % (rigid) | vertex % (+scale) | raw % | expr MAE | albedo dE00 (gain) "

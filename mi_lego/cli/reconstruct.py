@@ -15,7 +15,7 @@ def register(sub) -> None:
     p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
                    help="refuse faces with fewer pixels between the eye centres")
     p.add_argument("--res", type=int, help="render / crop size of the photometric fit (pixels; default 160, 256 with --smooth-fit)")
-    p.add_argument("--iters", type=int, help="photometric iterations (default 90; 60 with --no-light-first)")
+    p.add_argument("--iters", type=int, help="photometric iterations (default 180 for one photo, 120 for several; 60 with --no-light-first)")
     p.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                    help="fit the light against a smooth albedo first; --no-light-first: the earlier one-stage "
                         "schedule (1.5x faster, worse light, shape and landmarks; docs/reconstruct.md)")
@@ -31,6 +31,9 @@ def register(sub) -> None:
                    help="several photos of a face held still: fit one expression (default: one per photo)")
     p.add_argument("--no-landmark-offsets", action="store_true",
                    help="use dlib's points as they are (default: correct their learned gap to ICT's landmark vertices)")
+    p.add_argument("--slide-contour", action="store_true",
+                   help="let the jaw-contour landmarks slide along the face's projected outline (default: fixed "
+                        "vertices with the learned offset; measured in docs/reconstruct.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -47,7 +50,7 @@ def run(args) -> int:
                     iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet,
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
                     same_expression=args.same_expression, light_first=args.light_first,
-                    smooth_fit=args.smooth_fit)
+                    smooth_fit=args.smooth_fit, slide_contour=args.slide_contour)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

@@ -35,6 +35,64 @@ GAZE_PREFIX = "eyeLook"
 FOCAL_PRIOR, FOCAL_LOG_SD = 1.5, 0.35
 
 
+#: Sliding jaw contour: a contour landmark (0-16) may match the nearest vertex of the face's projected
+#: occluding contour (within CONTOUR_RADIUS eye distances of ICT's contour line, neutral face)
+#: instead of its fixed (offset) vertex, when that vertex is nearer to dlib's point; dlib marks the
+#: visible outline, which moves over the jaw with pose and shape.
+CONTOUR_RADIUS = 0.3
+
+
+class ContourSlider:
+    """Sliding correspondences for the 17 jaw-contour landmarks of ``model`` (a FaceModel).
+
+    ``region``: int64 (R,) vertex ids near ICT's contour line; ``faces``: int64 (T, 3) the faces
+    among them, indexed into ``region``."""
+
+    def __init__(self, model, radius: float = CONTOUR_RADIUS):
+        nb = model.neutral.double().numpy()
+        lm = np.asarray(model.landmarks)
+        P = nb[lm[:17]]
+        d = np.full(len(nb), np.inf)
+        for i in range(16):
+            ab = P[i + 1] - P[i]
+            t = np.clip(((nb - P[i]) @ ab) / (ab @ ab), 0.0, 1.0)
+            d = np.minimum(d, np.linalg.norm(nb - (P[i] + t[:, None] * ab), axis=1))
+        eye = np.linalg.norm(nb[lm[36:42]].mean(0) - nb[lm[42:48]].mean(0))
+        self.region = np.where(d < radius * eye)[0]
+        into = np.full(len(nb), -1)
+        into[self.region] = np.arange(len(self.region))
+        F = into[np.asarray(model.faces)]
+        self.faces = torch.as_tensor(F[(F >= 0).all(1)])
+
+    def outline(self, vc: torch.Tensor) -> torch.Tensor:
+        """Bool (R,): region vertices on the occluding contour of camera-space ``vc`` (R, 3) (camera
+        at the origin): incident to a face turned toward the camera and to one turned away."""
+        with torch.no_grad():
+            tri = vc[self.faces]
+            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            front = (n * tri.mean(1)).sum(-1) < 0
+            fv = torch.zeros(len(vc), dtype=torch.bool)
+            bv = torch.zeros(len(vc), dtype=torch.bool)
+            fv[self.faces[front].reshape(-1)] = True
+            bv[self.faces[~front].reshape(-1)] = True
+            return fv & bv
+
+    def points(self, uv_fixed: torch.Tensor, uv_region: torch.Tensor, vc_region: torch.Tensor,
+               target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The 17 contour points (17, 2) px to compare with ``target`` (17, 2): each the fixed
+        ``uv_fixed`` point or, where nearer to the target, the nearest projected outline vertex
+        of ``uv_region`` (R, 2) (differentiable through it); and a bool (17,) of those that slid."""
+        on = self.outline(vc_region)
+        if not bool(on.any()):
+            return uv_fixed, torch.zeros(17, dtype=torch.bool)
+        cand = uv_region[on]
+        with torch.no_grad():
+            d = torch.cdist(target.to(cand.dtype), cand.detach())
+            dmin, j = d.min(1)
+            slid = dmin < torch.linalg.norm(uv_fixed.detach() - target, dim=-1)
+        return torch.where(slid[:, None], cand[j], uv_fixed), slid
+
+
 def landmark_weights() -> torch.Tensor:
     w = torch.ones(68)
     w[CONTOUR] = CONTOUR_WEIGHT
@@ -109,7 +167,7 @@ def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
 def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int]], *, iters: int = 400,
                   w_id: float = 2e-3, w_exp: float | None = None, share_expression: bool = False,
                   focal: float | None = None, share_focal: bool = False, offsets: np.ndarray | None = None,
-                  frozen_expr=(), progress=None) -> LandmarkFit:
+                  frozen_expr=(), slide_contour: bool = False, progress=None) -> LandmarkFit:
     """Fit ``model`` (a :class:`mi_lego.face.FaceModel`) to 68-point ``landmarks`` (P arrays (68, 2),
     pixels) of P photos of one person (sizes (W, H)). One identity; expression, pose and focal
     length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels;
@@ -117,7 +175,8 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
     ``offsets`` (68, 3) model units: added to the landmark vertices before projection (the dlib /
     ICT definition gap, :mod:`.landmark_offsets`); the reported RMS is against the offset points.
     ``w_exp``: the L1 expression prior's weight (None: :data:`EXPRESSION_PRIOR`); ``frozen_expr``:
-    expression indices held at 0 (e.g. :func:`gaze_indices`, which 68 landmarks do not see)."""
+    expression indices held at 0 (e.g. :func:`gaze_indices`, which 68 landmarks do not see).
+    ``slide_contour``: the jaw contour slides along the face's outline (:class:`ContourSlider`)."""
     if w_exp is None:
         w_exp = EXPRESSION_PRIOR
     P = len(landmarks)
@@ -130,6 +189,12 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
     Bi = model.identity_basis.reshape(model.n_identity, -1, 3)[:, lm_idx].double()
     Be = model.expression_basis.reshape(model.n_expression, -1, 3)[:, lm_idx].double()
     tgt = [torch.as_tensor(l, dtype=torch.float64) for l in landmarks]
+    slider = ContourSlider(model) if slide_contour else None
+    if slider is not None:
+        ridx = torch.as_tensor(slider.region)
+        nr = model.neutral[ridx].double()
+        Bir = model.identity_basis.reshape(model.n_identity, -1, 3)[:, ridx].double()
+        Ber = model.expression_basis.reshape(model.n_expression, -1, 3)[:, ridx].double()
     eyes = torch.tensor([float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in landmarks],
                         dtype=torch.float64)
     w = landmark_weights().double()
@@ -158,7 +223,13 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
         for p in range(P):
             e = expr[0 if share_expression else p]
             v = pts + torch.einsum("k,kvc->vc", e, Be)
-            uv = project(to_camera(v, rvec[p], t[p]), torch.exp(logf[0 if share_focal else p]), *cxy[p])
+            fp = torch.exp(logf[0 if share_focal else p])
+            uv = project(to_camera(v, rvec[p], t[p]), fp, *cxy[p])
+            if slider is not None:
+                vcr = to_camera(nr + torch.einsum("k,kvc->vc", ident, Bir) + torch.einsum("k,kvc->vc", e, Ber),
+                                rvec[p], t[p])
+                c17, _ = slider.points(uv[:17], project(vcr, fp, *cxy[p]), vcr, tgt[p][:17])
+                uv = torch.cat([c17, uv[17:]])
             r2 = ((uv - tgt[p]) ** 2).sum(-1) / eyes[p] ** 2
             per.append(r2.detach())
             total = total + (w * _charbonnier(r2)).sum() / w.sum()

@@ -38,8 +38,11 @@ TEX_SHAPE = (128, 256)
 #: the light direction is refined on the rendered loss halfway. Against the one-stage schedule on
 #: the validation faces: light closer to the truth, vertex error, landmarks and relit PSNR better;
 #: ID[dlib] of the astronaut's avatar 0.464-0.465 -> 0.449-0.460 (Grace Hopper: within the run-to-run
-#: spread); 1.5x the time (docs/reconstruct.md).
-LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5}
+#: spread); 1.5x the time (docs/reconstruct.md). Since 23 December, with 180 iterations, the albedo /
+#: light scale is held from just after the warm-up (``gauge`` 0.34) where the warm-up left it: the
+#: longer fit otherwise drifts the albedo darker and the light brighter (held-out relit PSNR 27.5 ->
+#: 26.9 dB at 180 iterations; 27.8 with the gauge; docs/reconstruct.md, "Longer fits").
+LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34}
 #: ``reconstruct(smooth_fit=True)`` / ``--smooth-fit`` (22 December; opt-in): on top of the light-first
 #: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
 #: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
@@ -56,8 +59,10 @@ SMOOTH_FIT_RES = 256
 #: 0.41 to 0.39 %; 0.02 was as good on the synthetic faces but a little worse on both portraits.
 LANDMARK_WEIGHT = 0.05
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
-#: of them warm up).
-DEFAULT_ITERS, LIGHT_FIRST_ITERS = 60, 90
+#: of them warm up) for one photo and for several (two thirds: the 5-minute budget of three photos).
+#: 90 / 60 until 23 December; 180 / 120 lowered the held-out landmark, vertex and scale-free relit
+#: errors at 2x the fit's time (docs/reconstruct.md, "Longer fits").
+DEFAULT_ITERS, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI = 60, 180, 120
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -297,8 +302,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
-           dir_search_at: float = 0.0, gauge: bool = False, polish_iters: int = 0, polish_smooth: float = 20.0,
-           frozen_expr=(), progress=None, seed: int = 0) -> PhotoFit:
+           dir_search_at: float | tuple = 0.0, gauge: bool | float = False, polish_iters: int = 0, polish_smooth: float = 20.0,
+           frozen_expr=(), slide_contour: bool = False, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -311,19 +316,22 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     ``warm_frac`` / ``warm_smooth``: the first fraction of the iterations with the albedo smoothness
     weight multiplied (the light settles before the texture can take up the shading), after which
     the texture's Adam state is reset and the light's step becomes ``lr_light_after`` (None: unchanged);
-    ``dir_search_at`` in (0, 1): at that fraction, refine each light direction by
+    ``dir_search_at`` in (0, 1) (or a tuple of them): at that fraction, refine each light direction by
     :func:`search_direction` on the rendered loss (0: never). ``gauge``: hold the mean ambient at
     ``ambient0`` after every step (albedo x k under lights / k renders the same photo, so the scale is
     not the photo's to decide; without the gauge the regularisers, which grow with the albedo squared,
-    drift it darker). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
+    drift it darker); a fraction in (0, 1): from that fraction of the iterations on, hold each colour
+    channel's mean ambient at the value it has then (the scale and colour balance that the
+    light-first warm-up found; each channel has its own albedo / light scale). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
     and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
-    expression indices held at 0 (``reconstruct`` passes the gaze shapes).
+    expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
+    landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`).
     :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
     search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
     and validation faces and the portraits in docs/reconstruct.md."""
-    from .landmark_fit import EXPRESSION_PRIOR
+    from .landmark_fit import EXPRESSION_PRIOR, ContourSlider
     from .scene import PhotoScene
 
     if w_exp is None:
@@ -378,6 +386,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     lmt = [torch.as_tensor(l, dtype=torch.float32) for l in lm_full]
     eyes = [float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in lm_full]
     lw = landmark_weights()
+    slider = ContourSlider(model) if slide_contour else None
     d_lm = torch.zeros(68, 3) if offsets is None else torch.as_tensor(offsets, dtype=torch.float32)
 
     def lm_cam(v: torch.Tensor, p: int) -> torch.Tensor:
@@ -401,6 +410,14 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         return (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
                 + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
 
+    search_its = {int(a * iters) for a in np.atleast_1d(dir_search_at) if a > 0}
+    if isinstance(gauge, bool):
+        gauge_from = 0 if gauge else None
+    elif 0.0 < gauge < 1.0:
+        gauge_from = int(gauge * iters)
+    else:
+        raise ValueError(f"gauge: True, False or a fraction of the iterations in (0, 1), not {gauge!r}")
+    gauge_ref = float(ambient0)
     history = []
     uv_px = np.clip(np.floor(uv * np.array([TEX_SHAPE[1], TEX_SHAPE[0]])).astype(int), 0,
                     [TEX_SHAPE[1] - 1, TEX_SHAPE[0] - 1])  # split vertex -> texel (x, y)
@@ -414,7 +431,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     sun_dirs[p] = reestimate_light(vc[src].numpy(), n[src].numpy(), alb_v, crops[p], *cam_info[p],
                                                    sun_dirs[p])
                     scenes[p].set_sun(sun_dirs[p])
-        if dir_search_at > 0 and it == int(dir_search_at * iters):
+        if it in search_its:
             with torch.no_grad():
                 v_now = model(ident[None], expr).expand(P, -1, -1)
                 for p in range(P):
@@ -444,6 +461,11 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             photo = photo_term(img, p)
             f = torch.tensor(init.cameras[p].f)
             uvl = project(lm_cam(verts[p], p), f, init.cameras[p].cx, init.cameras[p].cy)
+            if slider is not None:
+                vcr = to_camera(verts[p][slider.region], rvec[p], tvec[p])
+                c17, _ = slider.points(uvl[:17], project(vcr, f, init.cameras[p].cx, init.cameras[p].cy), vcr,
+                                       lmt[p][:17])
+                uvl = torch.cat([c17, uvl[17:]])
             r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
             lm_loss = (lw * torch.sqrt(r2 + 4e-4)).sum() / lw.sum()
             total = total + (photo + w_lm * lm_loss) / P
@@ -458,12 +480,17 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             expr.clamp_(0.0, 1.0)
             expr[:, list(frozen_expr)] = 0.0
             ident.clamp_(-4.0, 4.0)
-            if gauge:
-                # albedo x k with the lights / k renders the same photo: hold the mean ambient at its
-                # start, so the regularisers (which scale with the albedo squared) cannot lower
-                # themselves by darkening the albedo and brightening the light
-                k = float(amb.mean()) / float(ambient0)
-                if k > 0:
+            if gauge_from is not None and it >= gauge_from:
+                # albedo x k with the lights / k renders the same photo, in each colour channel: hold
+                # the ambient (its mean at ambient0 for gauge=True; each channel's mean over the
+                # photos where it was when a fractional gauge begins), so the regularisers (which
+                # scale with the albedo squared) cannot lower themselves by darkening the albedo and
+                # brightening the light, nor, with only the mean held, by trading one channel's light
+                # against another's (Grace Hopper's photo: green ambient 0.40 -> 0.05)
+                if it == gauge_from and not isinstance(gauge, bool):
+                    gauge_ref = amb.mean(0).clamp_min(1e-4)
+                k = (amb.mean() / gauge_ref) if isinstance(gauge, bool) else amb.mean(0) / gauge_ref
+                if bool((k > 0).all()):
                     amb.div_(k)
                     sun.div_(k)
                     tex.mul_(k)

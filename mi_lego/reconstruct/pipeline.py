@@ -58,7 +58,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 res: int | None = None, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
-                smooth_fit: bool = False, freeze_gaze: bool = True, lm_kw: dict | None = None) -> dict:
+                smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = False,
+                lm_kw: dict | None = None) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -68,11 +69,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     is photographed from several sides); by default each photo has its own of both.
     ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`, the default since
     22 December; ``refine_kw`` still overrides it); False: the one-stage schedule. ``iters``:
-    photometric iterations (default 90; 60 without ``light_first``). ``smooth_fit``: add
+    photometric iterations (default :data:`.photometric.LIGHT_FIRST_ITERS`, 180, for one photo and
+    ``LIGHT_FIRST_ITERS_MULTI``, 120, for several; 60 without ``light_first``). ``smooth_fit``: add
     :data:`.photometric.SMOOTH_FIT` (gauge, smoother albedo during the fit, albedo polish; 256 px unless
     ``res`` is given); opt-in, measured in docs/reconstruct.md. ``res``: None for :data:`DEFAULT_RES`.
     ``freeze_gaze``: hold the gaze shapes at 0 in both fits (neither the landmarks nor the masked
-    photo see the irises); ``lm_kw``: extra keyword arguments of :func:`.landmark_fit.fit_landmarks`
+    photo see the irises); ``slide_contour``: in both fits the jaw-contour landmarks slide along the
+    face's projected outline (:class:`.landmark_fit.ContourSlider`; opt-in, measured in
+    docs/reconstruct.md; default: fixed, offset vertices); ``lm_kw``: extra keyword arguments of :func:`.landmark_fit.fit_landmarks`
     (e.g. ``w_exp``; the photometric one takes its own from ``refine_kw``)."""
     import torch
     from tqdm import tqdm
@@ -81,11 +85,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     from ..face import FaceModel
     from .landmark_fit import EXPRESSION_PRIOR, fit_landmarks, gaze_indices
     from .landmark_offsets import landmark_offsets
-    from .photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, SMOOTH_FIT, SMOOTH_FIT_RES,
-                              make_crop, refine)
+    from .photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI,
+                              SMOOTH_FIT, SMOOTH_FIT_RES, make_crop, refine)
 
-    if iters is None:
-        iters = LIGHT_FIRST_ITERS if light_first else DEFAULT_ITERS
     if res is None:
         res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
     refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
@@ -100,6 +102,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     model = model or FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
     P = len(photos)
+    if iters is None:
+        iters = (LIGHT_FIRST_ITERS if P == 1 else LIGHT_FIRST_ITERS_MULTI) if light_first else DEFAULT_ITERS
     offsets = landmark_offsets() if lm_offsets else None
     bar = tqdm(total=lm_iters + iters + int(refine_kw.get("polish_iters", 0)), desc="reconstruct", unit="it", disable=not progress, leave=False)
     try:
@@ -107,13 +111,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
         frozen = gaze_indices(model.expression_names) if freeze_gaze else ()
         init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
                              offsets=offsets, progress=bar.update, share_focal=same_camera and P > 1,
-                             share_expression=same_expression and P > 1, frozen_expr=frozen, **(lm_kw or {}))
+                             share_expression=same_expression and P > 1, frozen_expr=frozen,
+                             **{"slide_contour": slide_contour, **(lm_kw or {})})
         t_lm = time.perf_counter() - t1
         crops = [make_crop(ph.rgb, d.landmarks, res)[0] for ph, d in zip(photos, dets)]
         t2 = time.perf_counter()
         fit = refine(model, uvs, crops, [d.landmarks for d in dets], init, res=res, iters=iters, spp=spp,
                      offsets=offsets, progress=bar.update, seed=seed, share_expression=same_expression and P > 1,
-                     frozen_expr=frozen, **(refine_kw or {}))
+                     frozen_expr=frozen, **{"slide_contour": slide_contour, **(refine_kw or {})})
         t_ph = time.perf_counter() - t2
     finally:
         bar.close()
@@ -174,6 +179,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
                      "same_expression": bool(same_expression), "light_first": bool(light_first),
                      "smooth_fit": bool(smooth_fit), "freeze_gaze": bool(freeze_gaze),
+                     "slide_contour": bool(slide_contour),
                      "landmark_fit": {"w_exp": EXPRESSION_PRIOR, **(lm_kw or {})},
                      "refine_defaults": {"w_lm": LANDMARK_WEIGHT, "w_exp": EXPRESSION_PRIOR}},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph, "interior": t_in,

@@ -95,6 +95,77 @@ def test_expression_prior_keeps_detector_noise_out_of_a_neutral_face(setup):
     assert old.expression[:, list(gaze)].max() > 0  # without freezing, the noise reaches the gaze shapes
 
 
+def _outline_landmarks(m, ident, rvec, t, f=1000.0, c=256.0):
+    """68 landmark pixels of the model face ``ident`` posed by ``rvec``, ``t``: the inner 51 at
+    ICT's vertices, the jaw contour where an outline detector puts it: at the projected occluding
+    contour vertex nearest to each contour vertex's projection (the fixed vertex where none is
+    within 10 px). Returns (landmarks (68, 2), the fixed-vertex truth (68, 2))."""
+    from mi_lego.reconstruct.landmark_fit import ContourSlider
+
+    s = ContourSlider(m)
+    with torch.no_grad():
+        v = m(ident[None])[0].double()
+        fixed = project(to_camera(v[m.landmarks], rvec, t), f, c, c)
+        vcr = to_camera(v[s.region], rvec, t)
+        on = project(vcr, f, c, c)[s.outline(vcr)]
+        d, j = torch.cdist(fixed[:17], on).min(1)
+        lm = fixed.clone()
+        lm[:17] = torch.where((d < 10)[:, None], on[j], fixed[:17])
+    return lm.numpy(), fixed.numpy()
+
+
+def test_contour_slider_follows_the_outline(setup):
+    """The outline of a frontal face lies in the slider's region; targets at the fixed points do
+    not slide; targets on the outline slide onto it exactly, with gradients through the vertices."""
+    from mi_lego.reconstruct.landmark_fit import ContourSlider
+
+    m, _ = setup
+    s = ContourSlider(m)
+    assert 200 < len(s.region) < 3000 and int(s.faces.max()) < len(s.region)
+    rvec, t = torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, -0.1, -3.0], dtype=torch.float64)
+    v = m.neutral.double()
+    vcr = to_camera(v[s.region], rvec, t).requires_grad_(True)
+    uvr = project(vcr, 1000.0, 256, 256)
+    fixed = project(to_camera(v[m.landmarks[:17]], rvec, t), 1000.0, 256, 256)
+    on = s.outline(vcr)
+    assert 20 < int(on.sum()) < len(s.region) // 2
+    pts, slid = s.points(fixed, uvr, vcr, fixed)
+    assert not slid.any() and torch.equal(pts, fixed)
+    tgt = uvr.detach()[on][torch.cdist(fixed.detach(), uvr.detach()[on]).argmin(1)] + 0.25
+    pts, slid = s.points(fixed + 5.0, uvr, vcr, tgt)  # fixed points 5 px off: the outline is nearer
+    assert slid.all()
+    # each on the outline vertex nearest its target: the one it was put beside or a nearer one
+    assert float(torch.linalg.norm(pts.detach() - tgt, dim=1).max()) <= 0.25 * math.sqrt(2) + 1e-9
+    pts.sum().backward()
+    assert vcr.grad.abs().sum() > 0
+
+
+def test_sliding_contour_fit_recovers_the_jaw(setup):
+    """Contour landmarks on the face's outline (as a detector marks it), the face turned 14 deg:
+    the fit with the sliding contour reprojects the true jaw-contour vertices better than the
+    fixed-vertex fit, and the inner points as well."""
+    m, _ = setup
+    ident = m.sample_identity(1, 8003)[0]
+    rvec, t = torch.tensor([0.05, 0.25, 0.0], dtype=torch.float64), torch.tensor([0.0, -0.1, -3.0], dtype=torch.float64)
+    lm, truth = _outline_landmarks(m, ident, rvec, t)
+    eye = float(np.linalg.norm(truth[36:42].mean(0) - truth[42:48].mean(0)))
+    assert np.sqrt(((lm[:17] - truth[:17]) ** 2).sum(1).mean()) / eye > 0.02  # the outline is not the vertices
+
+    def contour_err(r):
+        with torch.no_grad():
+            c = r.cameras[0]
+            v = m(torch.tensor(r.identity, dtype=torch.float32)[None],
+                  torch.tensor(r.expression, dtype=torch.float32))[0].double()
+            uv = project(to_camera(v[m.landmarks], torch.tensor(c.rvec), torch.tensor(c.t)), c.f, c.cx, c.cy).numpy()
+        e = ((uv - truth) ** 2).sum(1)
+        return np.sqrt(e[:17].mean()) / eye, np.sqrt(e[17:].mean()) / eye
+
+    fixed = contour_err(fit_landmarks(m, [lm], [(512, 512)], iters=300))
+    slide = contour_err(fit_landmarks(m, [lm], [(512, 512)], iters=300, slide_contour=True))
+    assert slide[0] < 0.7 * fixed[0], (slide, fixed)
+    assert slide[1] < fixed[1] + 0.002, (slide, fixed)
+
+
 def test_offsets_recovered_and_used_by_the_fit(setup):
     """A known per-landmark offset is recovered by ``fit_offsets`` from exact projections through
     several poses, and a landmark fit given that offset reprojects the offset points exactly."""
@@ -262,12 +333,33 @@ def test_search_direction_recovers_light_from_render(setup):
     assert math.degrees(math.acos(np.clip(best @ truth, -1, 1))) < 4.0
 
 
+def test_direction_search_runs_at_every_fraction_given(setup, monkeypatch):
+    """``dir_search_at`` as a tuple: one direction search per photo at each fraction given, none for 0."""
+    from mi_lego.reconstruct import photometric
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    shot = render_photo({}, m, s, procedural_albedo(m, s, 4), m.sample_identity(1, 8003)[0].numpy(),
+                        np.zeros(m.n_expression, np.float32), size=96, spp=1, seed=0)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(96, 96)], iters=10)
+    crop = photometric.make_crop(shot.rgb, lm, 24)[0]
+    calls = []
+    real = photometric.search_direction
+    monkeypatch.setattr(photometric, "search_direction",
+                        lambda loss, d0, **kw: calls.append(d0) or real(loss, d0, rounds=1, **kw))
+    for at, n in (((0.25, 0.75), 2), ((0.0, 0.5), 1)):
+        calls.clear()
+        photometric.refine(m, s, [crop], [lm], init, res=24, iters=4, spp=1, dir_search_at=at)
+        assert len(calls) == n, (at, len(calls))
+
+
 def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
     """One synthetic photo lit steeply from above (sun 2.2, ambient 0.4): the light-first schedule
     (``photometric.LIGHT_FIRST``) ends with the sun / ambient ratio and the sun's direction closer to
     the truth than the default schedule with the same number of steps (tiny renders, true landmarks).
     The ratio, not the sun's strength: one photo does not fix the albedo / light scale, and the
-    light-first schedule's gauge holds the ambient at its start."""
+    light-first schedule's gauge holds it where its warm-up left it."""
     from mi_lego.reconstruct.photometric import LIGHT_FIRST, make_crop, refine
     from mi_lego.reconstruct.synth import procedural_albedo, render_photo
 
@@ -292,7 +384,8 @@ def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
 
 def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     """What ``refine(gauge=True)`` relies on: albedo x k under lights / k renders the same image
-    (up to float rounding); and with the gauge on, the fit ends with the mean ambient at its start."""
+    (up to float rounding); and with the gauge on, the fit ends with the mean ambient at its start
+    (``gauge=True``) or where it was when the gauge began (``gauge=0.5``)."""
     from mi_lego.reconstruct.photometric import make_crop, refine, vertex_normals
     from mi_lego.reconstruct.synth import procedural_albedo, render_photo
 
@@ -319,6 +412,16 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     fit = refine(m, s, [crop], [lm], init, res=40, iters=6, spp=1, gauge=True, ambient0=0.45, lr_light=0.08)
     assert abs(float(fit.ambient.mean()) - 0.45) < 1e-5
     assert np.isfinite(fit.history).all() and fit.sun.min() > 0
+    # a fraction: free for the first steps, then held where it was -- the mean ambient after step 4
+    # of 6 (gauge from int(0.5 * 6) = 3, zero-based), which a free 4-step fit also ends with
+    kw = dict(res=40, spp=1, ambient0=0.45, lr_light=0.08)
+    held = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, **kw)
+    free4 = refine(m, s, [crop], [lm], init, iters=4, **kw)
+    moved = float(free4.ambient.mean())
+    assert abs(moved - 0.45) > 1e-3, moved
+    assert abs(float(held.ambient.mean()) - moved) < 1e-5, (float(held.ambient.mean()), moved)
+    with pytest.raises(ValueError, match="gauge"):
+        refine(m, s, [crop], [lm], init, iters=2, gauge=1.5, **kw)
 
 
 def test_scene_backward_only_for_the_inputs_asked(setup):

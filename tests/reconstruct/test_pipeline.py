@@ -12,9 +12,11 @@ pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
 skimage_data = pytest.importorskip("skimage.data")
 
 
-@pytest.mark.parametrize("flag,light_first", [([], True), (["--no-light-first"], False), (["--light-first"], True)])
+@pytest.mark.parametrize("flag,light_first", [([], True), (["--no-light-first"], False),
+                                              (["--light-first", "--slide-contour"], True)])
 def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first):
-    """The light-first schedule is the default; --no-light-first switches it off."""
+    """The light-first schedule is the default; --no-light-first switches it off; the sliding jaw
+    contour is opt-in (--slide-contour runs both fits with it)."""
     from PIL import Image
 
     from mi_lego.cli import main
@@ -29,6 +31,7 @@ def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_firs
     rec = json.loads((out / "reconstruction.json").read_text())
     assert rec["settings"]["light_first"] is light_first and rec["settings"]["iters"] == 4
     assert rec["settings"]["refine"] == (LIGHT_FIRST if light_first else {})
+    assert rec["settings"]["slide_contour"] is ("--slide-contour" in flag)
     assert all((out / f).is_file() for f in rec["files"])
 
 
