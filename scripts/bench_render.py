@@ -9,7 +9,10 @@
 Benchmark (all in one process, one after the other, on the 10-view LeGO rig at training
 settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face every
 iteration):
-- ``fused``: the Renderer as shipped (backward through render_backward_fused);
+- ``fused``: the Renderer as shipped (backward through render_backward_fused, BSDF rays as
+  occlusion tests: mi_lego.render.escape);
+- ``fused, Mitsuba sample``: the same with Mitsuba's own direct_projective ``sample`` (the
+  previous default), to show what the escape rays buy;
 - ``fused, full silhouette``: the same, but every primary-silhouette sample shaded (the
   previous default; ``Renderer.compact_silhouette = False``), to show what compaction buys;
 - ``stock backward``: the same Renderer with Mitsuba's own render_backward, to show what the
@@ -69,24 +72,27 @@ def timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True):
+def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escape=True):
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
 
     m = FaceModel(region)
     r, t_init, _ = timed(lambda: Renderer(rig, m.faces, res=res, spp=spp, sppc=sppc, sppp=sppp,
-                                          groups=m.vertex_groups, threads=2))
+                                          groups=m.vertex_groups, threads=2, escape_rays=escape))
     r.fused_backward = fused
     r.compact_silhouette = compact
     return m, r, t_init
 
 
-def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True):
+def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True,
+                   escape: bool = True):
     """(verts (1, V, 3), call(v, it) -> images) through mi_lego's Renderer."""
-    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact)
-    what = ("Renderer, fused backward (the default)" if fused and compact
-            else "Renderer, fused backward, every silhouette sample shaded (the previous default)" if fused
-            else "Renderer, Mitsuba's render_backward")
+    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape)
+    what = ("Renderer, fused backward, escape rays (the default)" if fused and compact and escape
+            else "Renderer, fused backward, Mitsuba's direct_projective sample (the previous default)"
+            if fused and compact
+            else "Renderer, fused backward, escape rays, every silhouette sample shaded" if fused
+            else "Renderer, Mitsuba's render_backward, escape rays")
     return m.neutral[None].clone(), (lambda v, it: r(v, seed=it, jitter_seed=it)), what
 
 
@@ -149,7 +155,7 @@ def _count_rays(r, v, it: int) -> dict:
     import drjit as dr
     import mitsuba as mi
 
-    counts = {"primary": 0, "secondary": 0, "shadow": 0}
+    counts = {"primary": 0, "secondary": 0, "shadow": 0, "escape": 0}
 
     def n_active(ray, active):
         if isinstance(active, bool) or active is None:
@@ -170,7 +176,9 @@ def _count_rays(r, v, it: int) -> dict:
         return orig["ray_intersect_preliminary"](self, ray, *a, **k)
 
     def ray_test(self, ray, *a, **k):
-        counts["shadow"] += n_active(ray, k.get("active", a[-1] if a else True))
+        # render.escape's BSDF rays: incoherent occlusion tests, a throughput of their own
+        kind = "escape" if sys._getframe(1).f_globals.get("__name__") == "mi_lego.render.escape" else "shadow"
+        counts[kind] += n_active(ray, k.get("active", a[-1] if a else True))
         return orig["ray_test"](self, ray, *a, **k)
 
     def sample_emitter_direction(self, ref, sample, test_visibility=True, active=True):
@@ -194,7 +202,8 @@ def _count_rays(r, v, it: int) -> dict:
 def ray_throughput(r, v, reps: int = 3) -> dict:
     """Rays / second of bare BVH queries in ``r``'s scene with face ``v``: primary rays
     (camera rays of every view at the renderer's res and spp, coherent), secondary rays
-    (cosine-distributed from the primary hits) and shadow tests (hits -> the key light)."""
+    (cosine-distributed from the primary hits), shadow tests (hits -> the key light) and escape
+    tests (the secondary rays as occlusion tests, as render.escape traces BSDF rays)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -204,8 +213,8 @@ def ray_throughput(r, v, reps: int = 3) -> dict:
         r._write_cameras(st)
         r.params.update()
     light = -np.asarray(st.light if st.light is not None else [0, 0, 1], dtype=np.float64)
-    out = {"primary": [], "secondary": [], "shadow": []}
-    n = {"primary": 0, "secondary": 0, "shadow": 0}
+    out = {"primary": [], "secondary": [], "shadow": [], "escape": []}
+    n = {"primary": 0, "secondary": 0, "shadow": 0, "escape": 0}
     for sensor in r.sensors:
         res, spp = r.res, r.spp
         idx = dr.arange(mi.UInt32, res * res * spp)
@@ -228,7 +237,8 @@ def ray_throughput(r, v, reps: int = 3) -> dict:
         dr.eval(sec, shd)
         for kind, fn, rays in (("primary", lambda: r.scene.ray_intersect_preliminary(ray, coherent=True), ray),
                                ("secondary", lambda: r.scene.ray_intersect_preliminary(sec, coherent=False), sec),
-                               ("shadow", lambda: r.scene.ray_test(shd), shd)):
+                               ("shadow", lambda: r.scene.ray_test(shd), shd),
+                               ("escape", lambda: r.scene.ray_test(sec), sec)):
             best = min(_timed_eval(fn) for _ in range(reps))
             out[kind].append(best)
             n[kind] += dr.width(rays.o)
@@ -464,7 +474,8 @@ def write_md(path: Path, data: dict) -> None:
         lines += ["", "## Monte Carlo bound", "",
                   "Rays one iteration issues (forward + fused backward, all 10 views; counted by wrapping the "
                   "scene's ray queries in a separate pass), over this machine's throughput for bare BVH queries "
-                  "in the same scene and face.", "",
+                  "in the same scene and face. Escape: BSDF rays traced as occlusion tests "
+                  "(`mi_lego.render.escape`), timed as such.", "",
                   "| rays | per iteration | throughput (M rays/s) | seconds |", "|---|---|---|---|"]
         for k, n in bd["rays"].items():
             thr = bd["throughput_rays_per_s"][k]
@@ -563,6 +574,7 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, Mitsuba sample": optimized_path(region, *settings, fused=True, escape=False),
                      "fused, full silhouette": optimized_path(region, *settings, fused=True, compact=False),
                      "stock backward": optimized_path(region, *settings, fused=False)}
             if not a.no_naive:

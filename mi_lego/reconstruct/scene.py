@@ -22,6 +22,7 @@ import torch
 
 from ..render.adjoint import render_backward_fused
 from ..render.backend import DEFAULT_VARIANT, use_variant
+from ..render.escape import patch_escape_rays
 
 #: The backward pass through :func:`~mi_lego.render.adjoint.render_backward_fused` (the renderer's: no primal
 #: kernels, silhouette shading on the visible samples only; same gradients in distribution as
@@ -102,6 +103,8 @@ class PhotoScene:
                 raise RuntimeError(f"PhotoScene: Mitsuba scene lacks parameter {k!r}: {list(self.params.keys())}")
         self.sensor = self.scene.sensors()[0]
         self.integrator = self.scene.integrator()
+        # no surface emits: BSDF rays as occlusion tests, the same images (render.escape)
+        patch_escape_rays(self.integrator, self.scene)
         self._hide_bg = background
 
     def __del__(self):

@@ -30,6 +30,7 @@ from .adjoint import render_backward_fused
 from .aov import aov_integrator
 from .backend import DEFAULT_VARIANT, owned, use_variant
 from .errors import RenderError
+from .escape import patch_escape_rays
 from .silhouette import patch_integrator
 from .rig import Jitter, Rig, draw_jitter, group_targets, light_direction, place_view, read_rig
 
@@ -81,6 +82,9 @@ class Renderer:
         groups: vertex groups for aimed views (name -> int indices, e.g.
             ``FaceModel.vertex_groups``); None: aimed views are placed from the bounding box.
         threads: Dr.Jit worker threads (None: leave as is).
+        escape_rays: a ``direct_projective`` integrator the renderer creates traces its BSDF
+            rays as occlusion tests when no surface emits (:mod:`~mi_lego.render.escape`: the
+            same images, fewer ray costs); False: Mitsuba's own ``sample``.
 
     Call: ``renderer(verts)`` with ``verts`` float32 (B, V, 3) (or (V, 3)), normalised frame
     -> images float32 (B, n_views, H, W, 3), linear radiance, differentiable w.r.t. ``verts``.
@@ -88,7 +92,8 @@ class Renderer:
 
     def __init__(self, rig: str | os.PathLike, faces, *, res: int = 224, spp: int = 4,
                  sppc: int | None = 4, sppp: int | None = 1, integrator=None,
-                 variant: str = DEFAULT_VARIANT, groups: dict | None = None, threads: int | None = None):
+                 variant: str = DEFAULT_VARIANT, groups: dict | None = None, threads: int | None = None,
+                 escape_rays: bool = True):
         self.mi = mi = use_variant(variant, threads)
         # rig.place_view rotates cameras with scipy's Rotation; importing scipy.spatial takes
         # 0.3-0.9 s, which belongs to construction rather than to the first render.
@@ -115,6 +120,10 @@ class Renderer:
         self.sensors = [sensors[v.id] for v in self.rig.views]
         self.integrator = self._make_integrator(integrator)
         self.integrator_name = self._integrator_name(integrator)
+        # only integrators this renderer made: a caller's mi.Integrator is not modified
+        #: whether the integrator traces BSDF rays as occlusion tests (mi_lego.render.escape)
+        self.escape_rays = bool(escape_rays and not isinstance(integrator, mi.Integrator)
+                                and patch_escape_rays(self.integrator, self.scene))
         self._light_key = f"{self.rig.light_id}.to_world" if self.rig.light_id else None
         if self._light_key and self._light_key not in self.params:
             self._light_key = None

@@ -1,0 +1,132 @@
+"""render.escape: direct_projective with occlusion-only BSDF rays gives Mitsuba's images and gradients."""
+
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+import pytest
+import torch
+
+from mi_lego.render import Renderer
+from mi_lego.render.escape import applicable, patch_escape_rays
+
+SCENES = Path(__file__).resolve().parents[2] / "scenes"
+
+
+def _scene(emitters: dict, textured: bool = False):
+    """A lit sphere on a plane (occluded and escaping BSDF rays both occur)."""
+    import mitsuba as mi
+
+    refl = ({"type": "checkerboard", "to_uv": mi.ScalarTransform4f().scale([4, 4, 1])} if textured
+            else {"type": "rgb", "value": [0.6, 0.5, 0.4]})
+    return mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1.5, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                   "sampler": {"type": "independent", "sample_count": 4},
+                   "film": {"type": "hdrfilm", "width": 40, "height": 32, "rfilter": {"type": "box"}}},
+        "ball": {"type": "sphere", "radius": 0.7, "bsdf": {"type": "diffuse", "reflectance": refl}},
+        "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, -0.7, 0]).rotate([1, 0, 0], -90)
+                  .scale(3), "bsdf": {"type": "diffuse"}},
+        **emitters,
+    })
+
+
+_AMBIENT = {"type": "constant", "radiance": {"type": "rgb", "value": [0.5, 0.6, 0.7]}, "sampling_weight": 0.0}
+_SUN = {"type": "directional", "direction": [-0.3, -1, -0.4], "irradiance": {"type": "rgb", "value": [2.0, 1.8, 1.5]}}
+
+
+def _envmap():
+    import mitsuba as mi
+
+    h, w = 16, 32
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([0.2 + xx / w, 0.3 + yy / h, np.full_like(xx, 0.5)], -1).astype(np.float32)
+    return {"type": "envmap", "bitmap": mi.Bitmap(img)}
+
+
+@pytest.mark.parametrize("lights", ["ambient+sun", "envmap+sun", "envmap (sampled)"])
+def test_forward_bit_identical_to_mitsuba(lights):
+    """Same random numbers, same arithmetic on every lane that can reach an emitter: the primal
+    image equals Mitsuba's bit for bit, also under a direction-dependent environment map
+    (which checks the escaped ray's interaction) and when the environment is emitter-sampled."""
+    import mitsuba as mi
+
+    em = {"ambient+sun": {"amb": _AMBIENT, "sun": _SUN},
+          "envmap+sun": {"env": dict(_envmap(), sampling_weight=0.0), "sun": _SUN},
+          "envmap (sampled)": {"env": _envmap()}}[lights]
+    scene = _scene(em, textured=True)
+    stock = scene.integrator()
+    fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
+    assert patch_escape_rays(fast, scene) and getattr(fast, "escape_rays", False)
+    for seed in (0, 5):
+        a = np.array(mi.render(scene, integrator=stock, seed=seed))
+        b = np.array(mi.render(scene, integrator=fast, seed=seed))
+        assert a.std() > 0.02  # a real image: lit, shadowed, and background
+        np.testing.assert_array_equal(a, b)
+
+
+def test_gradients_equal_mitsuba_for_lights_and_albedo():
+    """render_backward of the patched integrator equals Mitsuba's (same seed) for both light
+    radiances (the ambient one reaches the image through escaped BSDF rays only) and the
+    albedo, to 1e-5 of the largest entry (2 threads reorder float atomics). Vertex gradients:
+    the renderer test below."""
+    import mitsuba as mi
+
+    scene = _scene({"amb": _AMBIENT, "sun": _SUN})
+    params = mi.traverse(scene)
+    keys = ["amb.radiance.value", "sun.irradiance.value", "ball.bsdf.reflectance.value"]
+    stock = scene.integrator()
+    fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
+    assert patch_escape_rays(fast, scene)
+    g_img = mi.TensorXf(np.random.default_rng(1).normal(size=(32, 40, 3)).astype(np.float32))
+    out = []
+    for integ in (stock, fast):
+        for k in keys:
+            dr.enable_grad(params[k])
+        integ.render_backward(scene, params, g_img, seed=9)
+        out.append([np.array(dr.grad(params[k])) for k in keys])
+        for k in keys:
+            dr.disable_grad(params[k])
+    for a, b, k in zip(*out, keys):
+        assert np.abs(a).max() > 0, k
+        np.testing.assert_allclose(b, a, atol=1e-5 * np.abs(a).max(), err_msg=k)
+
+
+def test_renderer_uses_it_same_images_and_vertex_gradients(narrow_face):
+    """The training rig (jitter on, two meshes in a batch): images bit-identical with and
+    without escape rays, vertex gradients through the fused backward equal to 1e-5 of the
+    largest entry."""
+    rs = [Renderer(SCENES / "lego_hierarchical.xml", narrow_face.faces, res=24, spp=2, sppc=2, sppp=1,
+                   groups=narrow_face.vertex_groups, escape_rays=e) for e in (False, True)]
+    assert not rs[0].escape_rays and rs[1].escape_rays
+    v0 = narrow_face.neutral[None].repeat(2, 1, 1)
+    v0[1] *= 1.05
+    imgs, grads = [], []
+    for r in rs:
+        v = v0.clone().requires_grad_(True)
+        img = r(v, seed=4, jitter_seed=4)
+        ((img - 0.5) ** 2).mean().backward()
+        imgs.append(img.detach())
+        grads.append(v.grad)
+    assert torch.equal(imgs[0], imgs[1])
+    g0, g1 = grads
+    assert g0.abs().max() > 0
+    assert (g1 - g0).abs().max() <= 1e-5 * g0.abs().max()
+
+
+def test_not_applied_where_a_surface_emits():
+    """An area light needs the BSDF ray's nearest hit: the integrator is left as it is."""
+    import mitsuba as mi
+
+    scene = _scene({"amb": _AMBIENT, "lamp": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 2, 0])
+                                              .rotate([1, 0, 0], 90), "emitter": {"type": "area"}}})
+    integ = scene.integrator()
+    assert not applicable(integ, scene)
+    assert not patch_escape_rays(integ, scene)
+    assert "sample" not in vars(integ)
+    # nor with indirect-visibility samples (they need the nearest hit as a seed ray), and a
+    # non-projective integrator is never patched
+    assert not applicable(mi.load_dict({"type": "direct_projective", "sppi": 4}), _scene({"amb": _AMBIENT, "sun": _SUN}))
+    assert not applicable(mi.load_dict({"type": "direct"}), _scene({"amb": _AMBIENT, "sun": _SUN}))
