@@ -11,10 +11,13 @@ settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face 
 iteration):
 - ``fused``: the Renderer as shipped (backward through render_backward_fused, BSDF rays as
   occlusion tests: mi_lego.render.escape);
-- ``fused, Mitsuba sample``: the same with Mitsuba's own direct_projective ``sample`` (the
-  previous default), to show what the escape rays buy;
+- ``fused, sampling order``: the same with the visible silhouette samples shaded in sampling
+  order (``adjoint.SORT_TILE = None``; the default until 23 December evening), to show what the
+  tile order buys;
+- ``fused, Mitsuba sample``: the same with Mitsuba's own direct_projective ``sample``, to show
+  what the escape rays buy;
 - ``fused, full silhouette``: the same, but every primary-silhouette sample shaded (the
-  previous default; ``Renderer.compact_silhouette = False``), to show what compaction buys;
+  default until 20 December; ``Renderer.compact_silhouette = False``), to show what compaction buys;
 - ``stock backward``: the same Renderer with Mitsuba's own render_backward, to show what the
   fused adjoint buys;
 - ``naive``: one ``dr.wrap``-ped ``mi.render`` per view, the scene loaded from XML for every
@@ -85,15 +88,25 @@ def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escap
 
 
 def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True,
-                   escape: bool = True):
-    """(verts (1, V, 3), call(v, it) -> images) through mi_lego's Renderer."""
+                   escape: bool = True, sort_tile: int | None = 8):
+    """(verts (1, V, 3), call(v, it) -> images, description) through mi_lego's Renderer; the
+    call sets ``mi_lego.render.adjoint.SORT_TILE`` (read by the backward that follows it)."""
+    from mi_lego.render import adjoint
+
     m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape)
-    what = ("Renderer, fused backward, escape rays (the default)" if fused and compact and escape
-            else "Renderer, fused backward, Mitsuba's direct_projective sample (the previous default)"
-            if fused and compact
-            else "Renderer, fused backward, escape rays, every silhouette sample shaded" if fused
-            else "Renderer, Mitsuba's render_backward, escape rays")
-    return m.neutral[None].clone(), (lambda v, it: r(v, seed=it, jitter_seed=it)), what
+    parts = ["fused backward" if fused else "Mitsuba's render_backward",
+             "escape rays" if escape else "Mitsuba's direct_projective sample"]
+    if fused:
+        parts.append(("visible silhouette samples in tile order" if sort_tile else
+                      "visible silhouette samples in sampling order") if compact else "every silhouette sample shaded")
+    default = fused and compact and escape and sort_tile == 8
+    what = "Renderer, " + ", ".join(parts) + (" (the default)" if default else "")
+
+    def call(v, it):
+        adjoint.SORT_TILE = sort_tile
+        return r(v, seed=it, jitter_seed=it)
+
+    return m.neutral[None].clone(), call, what
 
 
 def first_call(region, rig, res, spp, sppc, sppp) -> dict:
@@ -574,12 +587,19 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, sampling order": optimized_path(region, *settings, fused=True, sort_tile=None),
                      "fused, Mitsuba sample": optimized_path(region, *settings, fused=True, escape=False),
                      "fused, full silhouette": optimized_path(region, *settings, fused=True, compact=False),
                      "stock backward": optimized_path(region, *settings, fused=False)}
             if not a.no_naive:
                 paths["naive"] = naive_path(region, *settings)
-            res = bench_paths(paths, a.rounds)
+            from mi_lego.render import adjoint
+
+            sort_default = adjoint.SORT_TILE
+            try:
+                res = bench_paths(paths, a.rounds)
+            finally:
+                adjoint.SORT_TILE = sort_default  # the paths set it per call
             data["bench"].append({"region": region, "verts": int(paths["fused"][0].shape[1]), "paths": res,
                                   "peak_rss_mb_after": peak_rss_mb()})
         data["profile"] = profile("head", *settings)

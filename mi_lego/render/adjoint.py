@@ -15,7 +15,8 @@ block / develop code -- cheap, and exact for any reconstruction filter -- and is
 as the gradient of each sample's (still unevaluated) value before one traversal. Sample
 positions, masks and random numbers are those of ``render_backward``, drawn in the same
 order from the same seeds -- except that by default (``compact=True``) the primary-silhouette
-term shades only its visible samples, with random numbers of their own (same distribution).
+term shades only its visible samples, in pixel-tile order (:data:`SORT_TILE`), with random
+numbers of their own (same distribution).
 """
 
 from __future__ import annotations
@@ -71,13 +72,53 @@ def _film_adjoint(film, splat, grad_in, n: int, spectrum_type):
     return g
 
 
+#: Kept silhouette samples are shaded in the order of the 8 x 8 pixel tile they land in (None:
+#: in sampling order). Their edge points are drawn at random over the whole silhouette, so in
+#: sampling order the SIMD packets of rays traced together point all over the image.
+SORT_TILE: int | None = 8
+
+
+def _tile_key(uv, film_size, tile: int):
+    """Sort key (mi.UInt32) of film positions ``uv`` (mi.Point2f, pixels): ``tile`` x ``tile``
+    pixel tiles in raster order, raster order within a tile."""
+    import drjit as dr
+    import mitsuba as mi
+
+    w, h = int(film_size[0]), int(film_size[1])
+    x = mi.UInt32(dr.clip(uv.x, 0, w))
+    y = mi.UInt32(dr.clip(uv.y, 0, h))
+    tiles_x = (w + 1) // tile + 1
+    return ((y // tile) * tiles_x + x // tile) * (tile * tile) + (y % tile) * tile + x % tile
+
+
+def _dense(idx):
+    """(idx, live, n) for compressed indices ``idx`` (mi.UInt32, width n >= 1), made opaque.
+
+    Dr.Jit compiles width-1 arrays as scalars, i.e. into kernels of their own (a recompile
+    mid-training); a single index is therefore padded with an inactive copy (``live`` False)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(idx)
+    if n == 1:
+        i0 = int(idx[0])
+        idx, live, n = mi.UInt32(i0, i0), mi.Bool(True, False), 2
+    else:
+        live = dr.full(mi.Bool, True, n)
+    # in memory in both cases, so that both run the same (cached) kernels
+    dr.make_opaque(idx, live)
+    return idx, live, n
+
+
 def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     """The silhouette samples of ``ss`` (mi.SilhouetteSample3f, width n) that can contribute:
     valid, inside ``sensor``'s frustum, and not occluded from ``sensor_center`` -- the two
     tests ``ProjectiveDetail.eval_primary_silhouette_radiance_difference`` applies before it
-    shades, done here on every sample and once. Returns (the kept samples gathered into a
-    dense array, an independent sampler of that width seeded with ``seed``, the mask of
-    real (not padding) entries), or (None, None, None) when none is kept."""
+    shades, done here on every sample and once. With :data:`SORT_TILE`, the samples in the
+    frustum are put in tile order (:func:`_tile_order`) before the visibility rays are traced,
+    and stay in it. Returns (the kept samples gathered into a dense array, an independent
+    sampler of that width seeded with ``seed``, the mask of real (not padding) entries), or
+    (None, None, None) when none is kept."""
     import drjit as dr
     import mitsuba as mi
 
@@ -85,25 +126,28 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     it.p = ss.p
     ds, _ = sensor.sample_direction(it, mi.Point2f(0), valid)
     keep = valid & (ds.pdf != 0)
+    if SORT_TILE:
+        dr.eval(ss, keep, ds.uv)  # one kernel: the sampling and the frustum test
+        idx = dr.compress(keep)
+        if dr.width(idx) == 0:
+            return None, None, None
+        if dr.width(idx) > 1:
+            # a stable sort in Dr.Jit (deterministic, and no host round trip: an index array
+            # made from numpy memory would specialise kernels on its alignment)
+            key = _tile_key(dr.gather(mi.Point2f, ds.uv, idx), sensor.film().crop_size(), SORT_TILE)
+            idx = dr.gather(mi.UInt32, idx, dr.argsort(key))
+        idx, keep, _ = _dense(idx)
+        ss = dr.gather(mi.SilhouetteSample3f, ss, idx)
     ss_inv = mi.SilhouetteSample3f(ss)
     ss_inv.d = -ss_inv.d
     ray = ss_inv.spawn_ray()
     ray.maxt = dr.norm(sensor_center - ray.o) * (1 - mi.math.ShadowEpsilon)
     keep &= ~scene.ray_test(ray, keep)
-    dr.eval(ss, keep)  # one kernel for the sampling and both tests
+    dr.eval(ss, keep)
     idx = dr.compress(keep)
-    n = dr.width(idx)
-    if n == 0:
+    if dr.width(idx) == 0:
         return None, None, None
-    if n == 1:
-        # Dr.Jit compiles width-1 arrays as scalars, i.e. into kernels of their own (a
-        # recompile mid-training); pad with an inactive copy instead.
-        i0 = int(idx[0])
-        idx, live, n = mi.UInt32(i0, i0), mi.Bool(True, False), 2
-    else:
-        live = dr.full(mi.Bool, True, n)
-    # in memory in both cases, so that both run the same (cached) kernels
-    dr.make_opaque(idx, live)
+    idx, live, n = _dense(idx)
     ss = dr.gather(mi.SilhouetteSample3f, ss, idx)
     sampler = sensor.sampler().clone()
     sampler.set_sample_count(1)

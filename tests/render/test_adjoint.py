@@ -204,3 +204,41 @@ def test_compacted_silhouette_shades_fewer_samples(face_renderer):
     big = [k for k in hist if str(k["type"]).endswith("JIT") and k["operation_count"] > 1000]
     assert big and all(k["size"] < 0.5 * n_samples for k in big), [(k["size"], k["operation_count"]) for k in big]
 
+
+
+def test_kept_silhouette_samples_are_the_same_set_in_tile_order(face_renderer, monkeypatch):
+    """Sorting the kept samples by 8 x 8 pixel tile (SIMD-coherent rays) permutes them and
+    nothing else: the same samples as in sampling order, their tile keys non-decreasing."""
+    import mitsuba as mi
+
+    import mi_lego.render.adjoint as adjoint
+
+    r = face_renderer
+    integ = _silhouette_integrator(r)
+    st = r.plan(torch.from_numpy(r._test_verts)[None], seed=3, jitter_seed=3)[0]
+    v = mi.Float(st.verts.reshape(-1))
+    dr.enable_grad(v)  # a silhouette shape is one with a differentiable parameter
+    r._write_mesh(v)
+    r._write_cameras(st)
+    r.params.update()
+    for view in (0, 7):
+        sensor = r.sensors[view]
+        integ.proj_detail.init_primarily_visible_silhouette(r.scene, sensor)
+        out = {}
+        for tile in (None, 8):
+            monkeypatch.setattr(adjoint, "SORT_TILE", tile)
+            sampler, _ = integ.prepare(sensor, 0xFFFFFFFF ^ 5, 4, [])
+            center = sensor.world_transform() @ mi.Point3f(0)
+            ss = integ.proj_detail.sample_primarily_visible_silhouette(r.scene, center, sampler.next_2d(), True)
+            valid = ss.is_valid() & (ss.pdf > 0)
+            kept, _, live = adjoint._visible_silhouette(r.scene, sensor, center, ss, valid, 1)
+            p = np.array(kept.p).T[np.array(live)]
+            it = dr.zeros(mi.Interaction3f)
+            it.p = kept.p
+            uv = sensor.sample_direction(it, mi.Point2f(0))[0].uv
+            out[tile] = p, np.array(adjoint._tile_key(uv, sensor.film().crop_size(), 8))[np.array(live)]
+        (p0, _), (p8, k8) = out[None], out[8]
+        assert len(p0) > 10, view
+        assert np.all(np.diff(k8.astype(np.int64)) >= 0), view
+        np.testing.assert_array_equal(np.unique(p0, axis=0), np.unique(p8, axis=0))
+    dr.disable_grad(v)
