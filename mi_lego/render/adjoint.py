@@ -115,7 +115,7 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     valid, inside ``sensor``'s frustum, and not occluded from ``sensor_center`` -- the two
     tests ``ProjectiveDetail.eval_primary_silhouette_radiance_difference`` applies before it
     shades, done here on every sample and once. With :data:`SORT_TILE`, the samples in the
-    frustum are put in tile order (:func:`_tile_order`) before the visibility rays are traced,
+    frustum are put in tile order (:func:`_tile_key`) before the visibility rays are traced,
     and stay in it. Returns (the kept samples gathered into a dense array, an independent
     sampler of that width seeded with ``seed``, the mask of real (not padding) entries), or
     (None, None, None) when none is kept."""
@@ -143,7 +143,7 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     ray = ss_inv.spawn_ray()
     ray.maxt = dr.norm(sensor_center - ray.o) * (1 - mi.math.ShadowEpsilon)
     keep &= ~scene.ray_test(ray, keep)
-    dr.eval(ss, keep)
+    dr.eval(ss, keep)  # the visibility test (with the sampling and the frustum test when unsorted)
     idx = dr.compress(keep)
     if dr.width(idx) == 0:
         return None, None, None

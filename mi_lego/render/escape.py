@@ -63,7 +63,7 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
     docstring; the rest is that code, kept line for line so that it can be compared."""
     import drjit as dr
     import mitsuba as mi
-    from mitsuba.ad.integrators.common import mis_weight, solid_angle_to_area_jacobian
+    from mitsuba.ad.integrators.common import mis_weight
 
     del depth, δL, state_in, kwargs
     primal = mode == dr.ADMode.Primal
