@@ -92,6 +92,13 @@ class ContourSlider:
             slid = dmin < torch.linalg.norm(uv_fixed.detach() - target, dim=-1)
         return torch.where(slid[:, None], cand[j], uv_fixed), slid
 
+    def apply(self, uv: torch.Tensor, vc_region: torch.Tensor, project_px, target: torch.Tensor) -> torch.Tensor:
+        """``uv`` (68, 2) px with its 17 contour points slid (:meth:`points`); ``vc_region`` (R, 3):
+        the region vertices in camera space, ``project_px``: camera space (N, 3) -> px (N, 2), the
+        projection ``uv`` was made with; ``target`` (68, 2) px, dlib's points."""
+        c17, _ = self.points(uv[:17], project_px(vc_region), vc_region, target[:17])
+        return torch.cat([c17, uv[17:]])
+
 
 def landmark_weights() -> torch.Tensor:
     w = torch.ones(68)
@@ -228,8 +235,7 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
             if slider is not None:
                 vcr = to_camera(nr + torch.einsum("k,kvc->vc", ident, Bir) + torch.einsum("k,kvc->vc", e, Ber),
                                 rvec[p], t[p])
-                c17, _ = slider.points(uv[:17], project(vcr, fp, *cxy[p]), vcr, tgt[p][:17])
-                uv = torch.cat([c17, uv[17:]])
+                uv = slider.apply(uv, vcr, lambda x: project(x, fp, *cxy[p]), tgt[p])
             r2 = ((uv - tgt[p]) ** 2).sum(-1) / eyes[p] ** 2
             per.append(r2.detach())
             total = total + (w * _charbonnier(r2)).sum() / w.sum()

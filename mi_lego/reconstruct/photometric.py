@@ -462,10 +462,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             f = torch.tensor(init.cameras[p].f)
             uvl = project(lm_cam(verts[p], p), f, init.cameras[p].cx, init.cameras[p].cy)
             if slider is not None:
-                vcr = to_camera(verts[p][slider.region], rvec[p], tvec[p])
-                c17, _ = slider.points(uvl[:17], project(vcr, f, init.cameras[p].cx, init.cameras[p].cy), vcr,
-                                       lmt[p][:17])
-                uvl = torch.cat([c17, uvl[17:]])
+                cam = init.cameras[p]
+                uvl = slider.apply(uvl, to_camera(verts[p][slider.region], rvec[p], tvec[p]),
+                                   lambda x: project(x, f, cam.cx, cam.cy), lmt[p])
             r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
             lm_loss = (lw * torch.sqrt(r2 + 4e-4)).sum() / lw.sum()
             total = total + (photo + w_lm * lm_loss) / P
