@@ -63,11 +63,34 @@ def package_versions(names: tuple[str, ...] = ("mi_lego", "torch", "numpy", "sci
     return out
 
 
+def _cpu_facts() -> dict[str, str]:
+    """CPU model and widest SIMD extension from /proc/cpuinfo (Linux; empty elsewhere).
+
+    Dr.Jit's LLVM kernels and Embree run 16 lanes wide with AVX-512 and 8 with AVX2, so the
+    same shared host type can trace rays 2-3x faster from one day to the next."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return {}
+    out: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and "cpu_model" not in out:
+            out["cpu_model"] = value.strip()
+        elif key == "flags" and "simd" not in out:
+            flags = set(value.split())
+            out["simd"] = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "none")
+    return out
+
+
 def machine_info() -> dict[str, str | int]:
-    """Facts about the machine a result was computed on."""
+    """Facts about the machine a result was computed on (CPU model and SIMD level where the OS
+    reports them)."""
     return {
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count() or 0,
+        **_cpu_facts(),
     }
