@@ -10,7 +10,9 @@ Benchmark (all in one process, one after the other, on the 10-view LeGO rig at t
 settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face every
 iteration):
 - ``fused``: the Renderer as shipped (backward through render_backward_fused, BSDF rays as
-  occlusion tests: mi_lego.render.escape);
+  occlusion tests and the rig's one BSDF and emitters called directly: mi_lego.render.escape);
+- ``fused, virtual calls``: the same with the BSDF and emitters reached through Mitsuba's
+  virtual calls (the default until 23 December night), to show what the direct calls buy;
 - ``fused, sampling order``: the same with the visible silhouette samples shaded in sampling
   order (``adjoint.SORT_TILE = None``; the default until 23 December evening), to show what the
   tile order buys;
@@ -75,31 +77,35 @@ def timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escape=True):
+def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escape=True, direct=True):
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
+    from mi_lego.render.escape import patch_escape_rays
 
     m = FaceModel(region)
     r, t_init, _ = timed(lambda: Renderer(rig, m.faces, res=res, spp=spp, sppc=sppc, sppp=sppp,
                                           groups=m.vertex_groups, threads=2, escape_rays=escape))
+    if escape and not direct:  # escape rays through Mitsuba's virtual calls (the 23 December default)
+        patch_escape_rays(r.integrator, r.scene, direct=False)
     r.fused_backward = fused
     r.compact_silhouette = compact
     return m, r, t_init
 
 
 def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True,
-                   escape: bool = True, sort_tile: int | None = 8):
+                   escape: bool = True, sort_tile: int | None = 8, direct: bool = True):
     """(verts (1, V, 3), call(v, it) -> images, description) through mi_lego's Renderer; the
     call sets ``mi_lego.render.adjoint.SORT_TILE`` (read by the backward that follows it)."""
     from mi_lego.render import adjoint
 
-    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape)
+    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape, direct)
     parts = ["fused backward" if fused else "Mitsuba's render_backward",
-             "escape rays" if escape else "Mitsuba's direct_projective sample"]
+             ("escape rays, direct calls" if r.escape_direct else "escape rays, virtual calls") if r.escape_rays
+             else "Mitsuba's direct_projective sample"]
     if fused:
         parts.append(("visible silhouette samples in tile order" if sort_tile else
                       "visible silhouette samples in sampling order") if compact else "every silhouette sample shaded")
-    default = fused and compact and escape and sort_tile == 8
+    default = fused and compact and escape and sort_tile == 8 and direct
     what = "Renderer, " + ", ".join(parts) + (" (the default)" if default else "")
 
     def call(v, it):
@@ -189,8 +195,11 @@ def _count_rays(r, v, it: int) -> dict:
         return orig["ray_intersect_preliminary"](self, ray, *a, **k)
 
     def ray_test(self, ray, *a, **k):
-        # render.escape's BSDF rays: incoherent occlusion tests, a throughput of their own
-        kind = "escape" if sys._getframe(1).f_globals.get("__name__") == "mi_lego.render.escape" else "shadow"
+        # render.escape's BSDF rays: incoherent occlusion tests, a throughput of their own; its
+        # direct-call emitter sample traces the shadow rays
+        caller = sys._getframe(1)
+        kind = ("escape" if caller.f_globals.get("__name__") == "mi_lego.render.escape"
+                and caller.f_code.co_name != "sample_emitter_direction" else "shadow")
         counts[kind] += n_active(ray, k.get("active", a[-1] if a else True))
         return orig["ray_test"](self, ray, *a, **k)
 
@@ -374,6 +383,14 @@ def bench_paths(paths: dict, rounds: int) -> dict:
     return out
 
 
+def paired_ratio(times: list[float], base: list[float]) -> tuple[float, float, float]:
+    """(lower quartile, median, upper quartile) of times[i] / base[i] over the rounds."""
+    import numpy as np
+
+    r = np.asarray(times, float) / np.asarray(base, float)
+    return tuple(float(x) for x in np.percentile(r, [25, 50, 75]))
+
+
 def study(rig: str, res: int, reps: int = 3) -> list[dict]:
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
@@ -446,15 +463,21 @@ def write_md(path: Path, data: dict) -> None:
     if data.get("bench"):
         lines += ["## Steady state, all paths interleaved", "",
                   "Wall seconds (CPU seconds in brackets). The paths take turns, one iteration each per "
-                  "round, so a drifting shared CPU slows them alike; steady = median over the rounds.", "",
-                  "| verts | path | first fwd+bwd | steady fwd | steady fwd+bwd | vs fused |", "|---|---|---|---|---|---|"]
+                  "round, so a drifting shared CPU slows them alike; steady = median over the rounds; "
+                  "'vs fused' = ratio of the medians, 'paired' = median over the rounds of each round's "
+                  "ratio to the fused path's iteration of the same round (less sensitive to drift; "
+                  "the spread is the rounds' interquartile range).", "",
+                  "| verts | path | first fwd+bwd | steady fwd | steady fwd+bwd | vs fused | paired |",
+                  "|---|---|---|---|---|---|---|"]
         for row in data["bench"]:
             base = row["paths"]["fused"]["steady_median"]["fwdbwd_s"]
+            base_rounds = [x["fwdbwd_s"] for x in row["paths"]["fused"]["steady"]]
             for name, p in row["paths"].items():
                 f, st = p["first"], p["steady_median"]
+                q = paired_ratio([x["fwdbwd_s"] for x in p["steady"]], base_rounds)
                 lines.append(f"| {row['verts']} | {p['what']} | {f['fwdbwd_s']:.2f} | {st['fwd_s']:.2f} "
                              f"({st['fwd_cpu_s']:.2f}) | {st['fwdbwd_s']:.2f} ({st['fwdbwd_cpu_s']:.2f}) | "
-                             f"{st['fwdbwd_s'] / base:.2f}x |")
+                             f"{st['fwdbwd_s'] / base:.2f}x | {q[1]:.2f}x ({q[0]:.2f}-{q[2]:.2f}) |")
         fc = data["first_call"]
         lines += ["", "## First call of a fresh process (11,248 vertices)", "",
                   "| kernel cache | Renderer() s | first fwd s | first fwd+bwd s |", "|---|---|---|---|"]
@@ -587,6 +610,7 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, virtual calls": optimized_path(region, *settings, fused=True, direct=False),
                      "fused, sampling order": optimized_path(region, *settings, fused=True, sort_tile=None),
                      "fused, Mitsuba sample": optimized_path(region, *settings, fused=True, escape=False),
                      "fused, full silhouette": optimized_path(region, *settings, fused=True, compact=False),

@@ -13,6 +13,15 @@ skipped too.
 numbers, same values: forward images are bit-identical to Mitsuba's and gradients equal to
 float reordering (``tests/render/test_escape.py``). Everything else (projective silhouette
 terms, the fused backward) calls ``sample`` and so takes the cheaper rays too.
+
+``direct=True`` (the :class:`~mi_lego.render.Renderer`'s rigs) also replaces the virtual calls
+(through ``BSDFPtr`` / ``EmitterPtr`` arrays) with direct calls where every lane can only reach
+one object: one BSDF for every shape, exactly one emitter with a positive sampling weight (the
+only one emitter sampling can pick) and the environment for escaped rays (:func:`direct_targets`).
+Dr.Jit compiles a virtual call as a dispatch over the instances present in each SIMD packet,
+and its adjoint as another; a direct call is inlined. The same values again (bit-identical
+images). Not for scenes whose emitter parameters carry gradients (the photometric fit): there a
+direct call broadcasts the parameters, and their adjoint needs reductions of its own.
 """
 
 from __future__ import annotations
@@ -47,11 +56,87 @@ def applicable(integrator, scene) -> bool:
     return True
 
 
-def patch_escape_rays(integrator, scene) -> bool:
+class DirectTargets:
+    """The objects :func:`_sample` calls directly (see :func:`direct_targets`)."""
+
+    def __init__(self, bsdf, emitter, emitter_index: int, env, env_index: int):
+        import mitsuba as mi
+
+        self.bsdf, self.emitter, self.emitter_index = bsdf, emitter, emitter_index
+        self.env, self.env_index = env, env_index
+        self.emitter_infinite = mi.has_flag(emitter.flags(), mi.EmitterFlags.Infinite)
+
+    def sample_emitter_direction(self, scene, si, sample, active):
+        """``scene.sample_emitter_direction(si, sample, test_visibility=True, active)`` for a scene
+        where only ``self.emitter`` can be picked: the same selection arithmetic (index, weight,
+        reused sample), then a direct call. Lanes that pick another emitter (weight 0: never)
+        get nothing, as do inactive ones."""
+        import drjit as dr
+        import mitsuba as mi
+
+        idx, weight, x_re = scene.sample_emitter(sample.x, active)
+        active = active & (idx == self.emitter_index)
+        ds, spec = self.emitter.sample_direction(si, mi.Point2f(x_re, sample.y), active)
+        ds.pdf *= scene.pdf_emitter(idx, active)
+        spec *= weight
+        active &= ds.pdf != 0.0
+        active &= ~scene.ray_test(si.spawn_ray_to(ds.p), active)
+        ds.pdf = dr.select(active, ds.pdf, 0.0)
+        return ds, dr.select(active, spec, 0.0)
+
+    def env_eval(self, si, active):
+        """Radiance of the environment for escaped / missed lanes ``active`` (0 elsewhere)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        if self.env is None:
+            return mi.Spectrum(0.0)
+        return dr.select(active, self.env.eval(si, active), 0.0)
+
+    def env_pdf(self, scene, si, ds, active):
+        """``scene.pdf_emitter_direction(si, ds, active)`` for an escaped ray (``ds`` towards the
+        environment): the environment's density times its selection probability."""
+        import drjit as dr
+        import mitsuba as mi
+
+        if self.env is None:
+            return mi.Float(0.0)
+        pdf = self.env.pdf_direction(si, ds, active) * scene.pdf_emitter(mi.UInt32(self.env_index), active)
+        return dr.select(active, pdf, 0.0)
+
+
+def direct_targets(scene) -> DirectTargets | None:
+    """What :func:`_sample` may call directly in ``scene`` (on top of :func:`applicable`): one
+    BSDF object shared by every shape, exactly one emitter with a positive sampling weight, and
+    the environment emitter (or none) for escaped rays. None when that does not hold."""
+    shapes = list(scene.shapes())
+    if not shapes:
+        return None
+    bsdf = shapes[0].bsdf()
+    if bsdf is None or any(s.bsdf() is not bsdf for s in shapes[1:]):
+        return None
+    emitters = list(scene.emitters())
+    sampled = [i for i, e in enumerate(emitters) if float(e.sampling_weight()) > 0.0]
+    if len(sampled) != 1:
+        return None
+    env = scene.environment()
+    env_index = -1
+    if env is not None:
+        env_index = next((i for i, e in enumerate(emitters) if e is env), -1)
+        if env_index < 0 or env_index == sampled[0]:
+            return None
+    return DirectTargets(bsdf, emitters[sampled[0]], sampled[0], env, env_index)
+
+
+def patch_escape_rays(integrator, scene, direct: bool = False) -> bool:
     """Make ``integrator`` (``direct_projective``) trace its BSDF rays with ``ray_test`` when
-    :func:`applicable` holds for ``scene``. Returns whether it patched; changes nothing otherwise."""
+    :func:`applicable` holds for ``scene``; with ``direct``, also call the BSDF and the emitters
+    directly where :func:`direct_targets` allows it (``integrator.escape_direct`` says whether).
+    Returns whether it patched; changes nothing otherwise."""
     if not applicable(integrator, scene):
         return False
+    integrator._escape_direct = direct_targets(scene) if direct else None
+    integrator.escape_direct = integrator._escape_direct is not None
     integrator.sample = types.MethodType(_sample, integrator)
     integrator.escape_rays = True
     return True
@@ -59,13 +144,15 @@ def patch_escape_rays(integrator, scene) -> bool:
 
 def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, project=False,
             si_shade=None, **kwargs):
-    """``DirectProjectiveIntegrator.sample`` of Mitsuba 3.9 with the two changes of the module
-    docstring; the rest is that code, kept line for line so that it can be compared."""
+    """``DirectProjectiveIntegrator.sample`` of Mitsuba 3.9 with the changes of the module
+    docstring (escape rays; with ``self._escape_direct``, direct calls); the rest is that code,
+    kept line for line so that it can be compared."""
     import drjit as dr
     import mitsuba as mi
     from mitsuba.ad.integrators.common import mis_weight
 
     del depth, δL, state_in, kwargs
+    direct = getattr(self, "_escape_direct", None)  # DirectTargets: no virtual calls
     primal = mode == dr.ADMode.Primal
     ignore_ray = si_shade is not None
     bsdf_ctx = mi.BSDFContext()
@@ -79,19 +166,28 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True, active=active)
     if not self.hide_emitters:
         with dr.resume_grad(when=not primal):
-            L += si.emitter(scene).eval(si, active)
+            if direct is None:
+                L += si.emitter(scene).eval(si, active)
+            else:  # no surface emits: only a miss sees an emitter, the environment
+                L += direct.env_eval(si, active & ~si.is_valid())
     active_next = active & si.is_valid() & (self.max_depth > 1)
-    bsdf = si.bsdf(ray)
+    bsdf = si.bsdf(ray)  # (also computes UV partials when the BSDF wants them)
+    if direct is not None:
+        bsdf = direct.bsdf
 
     # ---------------------- Emitter sampling ----------------------
     active_em_ = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-    ds_em, emitter_val = scene.sample_emitter_direction(
-        si, sampler.next_2d(active_em_), test_visibility=True, active=active_em_)
+    if direct is None:
+        ds_em, emitter_val = scene.sample_emitter_direction(
+            si, sampler.next_2d(active_em_), test_visibility=True, active=active_em_)
+    else:
+        ds_em, emitter_val = direct.sample_emitter_direction(scene, si, sampler.next_2d(active_em_), active_em_)
     active_em = active_em_ & (ds_em.pdf != 0.0)
 
     with dr.resume_grad(when=not primal):
         if dr.hint(not primal, mode='scalar'):
-            is_infinite = mi.has_flag(ds_em.emitter.flags(), mi.EmitterFlags.Infinite)
+            is_infinite = (mi.has_flag(ds_em.emitter.flags(), mi.EmitterFlags.Infinite) if direct is None
+                           else mi.Bool(direct.emitter_infinite))
             # Mitsuba intersects ray_em here for textured area lights only (none: applicable())
             # and then selects the zero direction sample for every other lane.
             ds_em_diff = dr.zeros(mi.DirectionSample3f)
@@ -99,7 +195,10 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
             ds_em_diff.d = dr.select(~is_infinite, ds_em_diff.d, ds_em.d)
             ds_em = dr.replace_grad(ds_em, ds_em_diff)
             # no surface emitter: Mitsuba's solid-angle-to-area Jacobian is 1 on every lane
-            spec_em = scene.eval_emitter_direction(si, ds_em, active_em)
+            if direct is None:
+                spec_em = scene.eval_emitter_direction(si, ds_em, active_em)
+            else:
+                spec_em = dr.select(active_em, direct.emitter.eval_direction(si, ds_em, active_em), 0.0)
             inv_ds_pdf = dr.select(ds_em.pdf != 0, dr.rcp(ds_em.pdf), 0)
             emitter_val = dr.replace_grad(emitter_val, spec_em * dr.detach(inv_ds_pdf))
 
@@ -132,11 +231,16 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
             inv_bsdf_pdf = dr.select(bsdf_pdf != 0, dr.rcp(bsdf_pdf), 0)
             weight_bsdf = dr.replace_grad(weight_bsdf, bsdf_val * dr.detach(inv_bsdf_pdf))
 
-        # through the emitter pointer as Mitsuba does (a virtual call): a direct call would
-        # broadcast the emitter's parameters, and their adjoint would need reductions of its own
-        L_bsdf = si_bsdf.emitter(scene, escaped).eval(si_bsdf, escaped)
+        # by default through the emitter pointer as Mitsuba does (a virtual call): where the
+        # emitter's parameters carry gradients, a direct call broadcasts them, and their adjoint
+        # needs reductions of its own (the photometric fit; the rigs' lights have no gradients)
         ds_bsdf = mi.DirectionSample3f(scene, si=si_bsdf, ref=si)
-        pdf_emitter = scene.pdf_emitter_direction(ref=si, ds=ds_bsdf, active=escaped & ~delta_bsdf)
+        if direct is None:
+            L_bsdf = si_bsdf.emitter(scene, escaped).eval(si_bsdf, escaped)
+            pdf_emitter = scene.pdf_emitter_direction(ref=si, ds=ds_bsdf, active=escaped & ~delta_bsdf)
+        else:
+            L_bsdf = direct.env_eval(si_bsdf, escaped)
+            pdf_emitter = direct.env_pdf(scene, si, ds_bsdf, escaped & ~delta_bsdf)
         mis_bsdf = dr.select(delta_bsdf, 1.0, mis_weight(sample_bsdf.pdf, pdf_emitter))
         L[escaped] += L_bsdf * weight_bsdf * mis_bsdf
 

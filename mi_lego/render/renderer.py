@@ -83,8 +83,9 @@ class Renderer:
             ``FaceModel.vertex_groups``); None: aimed views are placed from the bounding box.
         threads: Dr.Jit worker threads (None: leave as is).
         escape_rays: a ``direct_projective`` integrator the renderer creates traces its BSDF
-            rays as occlusion tests when no surface emits (:mod:`~mi_lego.render.escape`: the
-            same images, fewer ray costs); False: Mitsuba's own ``sample``.
+            rays as occlusion tests when no surface emits, and calls the BSDF and emitters
+            directly where one object is all a lane can reach (:mod:`~mi_lego.render.escape`:
+            the same images, fewer ray costs, no virtual calls); False: Mitsuba's own ``sample``.
 
     Call: ``renderer(verts)`` with ``verts`` float32 (B, V, 3) (or (V, 3)), normalised frame
     -> images float32 (B, n_views, H, W, 3), linear radiance, differentiable w.r.t. ``verts``.
@@ -123,7 +124,7 @@ class Renderer:
         # only integrators this renderer made: a caller's mi.Integrator is not modified
         #: whether the integrator traces BSDF rays as occlusion tests (mi_lego.render.escape)
         self.escape_rays = bool(escape_rays and not isinstance(integrator, mi.Integrator)
-                                and patch_escape_rays(self.integrator, self.scene))
+                                and patch_escape_rays(self.integrator, self.scene, direct=True))
         self._light_key = f"{self.rig.light_id}.to_world" if self.rig.light_id else None
         if self._light_key and self._light_key not in self.params:
             self._light_key = None
@@ -148,6 +149,12 @@ class Renderer:
         self.set_topology(faces)
 
     # -- configuration -----------------------------------------------------------------
+    @property
+    def escape_direct(self) -> bool:
+        """Whether the integrator also calls the BSDF and the emitters directly
+        (:func:`~mi_lego.render.escape.direct_targets`)."""
+        return self.escape_rays and bool(getattr(self.integrator, "escape_direct", False))
+
     def _make_integrator(self, integrator):
         mi = self.mi
         if integrator is None:

@@ -8,27 +8,35 @@ import pytest
 import torch
 
 from mi_lego.render import Renderer
-from mi_lego.render.escape import applicable, patch_escape_rays
+from mi_lego.render.escape import applicable, direct_targets, patch_escape_rays
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
 
-def _scene(emitters: dict, textured: bool = False):
-    """A lit sphere on a plane (occluded and escaping BSDF rays both occur)."""
+def _scene(emitters: dict, textured: bool = False, shared_bsdf: bool = False):
+    """A lit sphere on a plane (occluded and escaping BSDF rays both occur); ``shared_bsdf``:
+    both made of one BSDF object (what escape.direct_targets needs)."""
     import mitsuba as mi
 
     refl = ({"type": "checkerboard", "to_uv": mi.ScalarTransform4f().scale([4, 4, 1])} if textured
             else {"type": "rgb", "value": [0.6, 0.5, 0.4]})
+    ball_bsdf = {"type": "diffuse", "reflectance": refl}
+    floor_bsdf = {"type": "diffuse"}
+    shared = {}
+    if shared_bsdf:
+        shared = {"mat": dict(ball_bsdf, id="mat")}
+        ball_bsdf = floor_bsdf = {"type": "ref", "id": "mat"}
     return mi.load_dict({
+        **shared,
         "type": "scene",
         "integrator": {"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0},
         "sensor": {"type": "perspective", "fov": 40,
                    "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1.5, 4], target=[0, 0, 0], up=[0, 1, 0]),
                    "sampler": {"type": "independent", "sample_count": 4},
                    "film": {"type": "hdrfilm", "width": 40, "height": 32, "rfilter": {"type": "box"}}},
-        "ball": {"type": "sphere", "radius": 0.7, "bsdf": {"type": "diffuse", "reflectance": refl}},
+        "ball": {"type": "sphere", "radius": 0.7, "bsdf": ball_bsdf},
         "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, -0.7, 0]).rotate([1, 0, 0], -90)
-                  .scale(3), "bsdf": {"type": "diffuse"}},
+                  .scale(3), "bsdf": floor_bsdf},
         **emitters,
     })
 
@@ -46,40 +54,46 @@ def _envmap():
     return {"type": "envmap", "bitmap": mi.Bitmap(img)}
 
 
-@pytest.mark.parametrize("lights", ["ambient+sun", "envmap+sun", "envmap (sampled)"])
-def test_forward_bit_identical_to_mitsuba(lights):
+@pytest.mark.parametrize("direct", [False, True], ids=["virtual calls", "direct calls"])
+@pytest.mark.parametrize("lights", ["ambient+sun", "envmap+sun", "envmap (sampled)", "sun alone"])
+def test_forward_bit_identical_to_mitsuba(lights, direct):
     """Same random numbers, same arithmetic on every lane that can reach an emitter: the primal
     image equals Mitsuba's bit for bit, also under a direction-dependent environment map
-    (which checks the escaped ray's interaction) and when the environment is emitter-sampled."""
+    (which checks the escaped ray's interaction) and when the environment is emitter-sampled;
+    with ``direct``, BSDF and emitters called directly (one BSDF shared by both shapes; not
+    possible when the environment is the sampled emitter)."""
     import mitsuba as mi
 
     em = {"ambient+sun": {"amb": _AMBIENT, "sun": _SUN},
           "envmap+sun": {"env": dict(_envmap(), sampling_weight=0.0), "sun": _SUN},
-          "envmap (sampled)": {"env": _envmap()}}[lights]
-    scene = _scene(em, textured=True)
+          "envmap (sampled)": {"env": _envmap()},
+          "sun alone": {"sun": _SUN}}[lights]
+    scene = _scene(em, textured=True, shared_bsdf=direct)
     stock = scene.integrator()
     fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
-    assert patch_escape_rays(fast, scene) and getattr(fast, "escape_rays", False)
+    assert patch_escape_rays(fast, scene, direct=direct) and getattr(fast, "escape_rays", False)
+    assert fast.escape_direct == (direct and lights != "envmap (sampled)")
     for seed in (0, 5):
         a = np.array(mi.render(scene, integrator=stock, seed=seed))
         b = np.array(mi.render(scene, integrator=fast, seed=seed))
-        assert a.std() > 0.02  # a real image: lit, shadowed, and background
+        assert a.std() > 0.02  # a real image: lit, shadowed, and background (black without an environment)
         np.testing.assert_array_equal(a, b)
 
 
-def test_gradients_equal_mitsuba_for_lights_and_albedo():
+@pytest.mark.parametrize("direct", [False, True], ids=["virtual calls", "direct calls"])
+def test_gradients_equal_mitsuba_for_lights_and_albedo(direct):
     """render_backward of the patched integrator equals Mitsuba's (same seed) for both light
     radiances (the ambient one reaches the image through escaped BSDF rays only) and the
-    albedo, to 1e-5 of the largest entry (2 threads reorder float atomics). Vertex gradients:
-    the renderer test below."""
+    albedo, to 1e-5 of the largest entry (2 threads reorder float atomics), with virtual and
+    with direct calls. Vertex gradients: the renderer test below."""
     import mitsuba as mi
 
-    scene = _scene({"amb": _AMBIENT, "sun": _SUN})
+    scene = _scene({"amb": _AMBIENT, "sun": _SUN}, shared_bsdf=direct)
     params = mi.traverse(scene)
-    keys = ["amb.radiance.value", "sun.irradiance.value", "ball.bsdf.reflectance.value"]
+    keys = ["amb.radiance.value", "sun.irradiance.value", ("mat" if direct else "ball.bsdf") + ".reflectance.value"]
     stock = scene.integrator()
     fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
-    assert patch_escape_rays(fast, scene)
+    assert patch_escape_rays(fast, scene, direct=direct) and fast.escape_direct == direct
     g_img = mi.TensorXf(np.random.default_rng(1).normal(size=(32, 40, 3)).astype(np.float32))
     out = []
     for integ in (stock, fast):
@@ -96,11 +110,11 @@ def test_gradients_equal_mitsuba_for_lights_and_albedo():
 
 def test_renderer_uses_it_same_images_and_vertex_gradients(narrow_face):
     """The training rig (jitter on, two meshes in a batch): images bit-identical with and
-    without escape rays, vertex gradients through the fused backward equal to 1e-5 of the
-    largest entry."""
+    without escape rays (and direct calls: one BSDF, one sampled emitter), vertex gradients
+    through the fused backward equal to 1e-5 of the largest entry."""
     rs = [Renderer(SCENES / "lego_hierarchical.xml", narrow_face.faces, res=24, spp=2, sppc=2, sppp=1,
                    groups=narrow_face.vertex_groups, escape_rays=e) for e in (False, True)]
-    assert not rs[0].escape_rays and rs[1].escape_rays
+    assert not rs[0].escape_rays and rs[1].escape_rays and rs[1].escape_direct
     v0 = narrow_face.neutral[None].repeat(2, 1, 1)
     v0[1] *= 1.05
     imgs, grads = [], []
@@ -130,3 +144,15 @@ def test_not_applied_where_a_surface_emits():
     # non-projective integrator is never patched
     assert not applicable(mi.load_dict({"type": "direct_projective", "sppi": 4}), _scene({"amb": _AMBIENT, "sun": _SUN}))
     assert not applicable(mi.load_dict({"type": "direct"}), _scene({"amb": _AMBIENT, "sun": _SUN}))
+
+
+def test_direct_calls_only_where_one_object_is_reachable():
+    """Two BSDFs, or two emitters that emitter sampling can pick, keep the virtual calls."""
+    two_suns = {"amb": _AMBIENT, "sun": _SUN, "sun2": dict(_SUN, direction=[0.4, -1, -0.2])}
+    assert direct_targets(_scene({"amb": _AMBIENT, "sun": _SUN}, shared_bsdf=False)) is None
+    assert direct_targets(_scene(two_suns, shared_bsdf=True)) is None
+    t = direct_targets(_scene({"amb": _AMBIENT, "sun": _SUN}, shared_bsdf=True))
+    assert t is not None and t.emitter.id() == "sun" and t.env.id() == "amb" and t.emitter_infinite
+    # no environment: escaped rays see nothing
+    t = direct_targets(_scene({"sun": _SUN}, shared_bsdf=True))
+    assert t is not None and t.env is None
