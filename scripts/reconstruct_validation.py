@@ -56,7 +56,7 @@ from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E402
 from mi_lego.reconstruct.landmark_fit import EXPRESSION_PRIOR, project, rodrigues, to_camera  # noqa: E402
-from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
+from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
                                               linear_to_srgb, srgb_to_linear)
 from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
@@ -369,6 +369,7 @@ def main() -> int:
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
                         "light_first": bool(args.light_first),
+                        "light_first_schedule": dict(LIGHT_FIRST) if args.light_first else None,
                         # the library defaults these runs used (refine_kw overrides them)
                         "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
                                      **{k: inspect.signature(reconstruct).parameters[k].default
