@@ -21,7 +21,8 @@ only one emitter sampling can pick) and the environment for escaped rays (:func:
 Dr.Jit compiles a virtual call as a dispatch over the instances present in each SIMD packet,
 and its adjoint as another; a direct call is inlined. The same values again (bit-identical
 images). Not for scenes whose emitter parameters carry gradients (the photometric fit): there a
-direct call broadcasts the parameters, and their adjoint needs reductions of its own.
+direct call broadcasts the parameters, and their adjoints need reductions of their own (its
+256 px step took twice as long).
 """
 
 from __future__ import annotations
