@@ -132,12 +132,11 @@ def direct_targets(scene) -> DirectTargets | None:
 def patch_escape_rays(integrator, scene, direct: bool = False) -> bool:
     """Make ``integrator`` (``direct_projective``) trace its BSDF rays with ``ray_test`` when
     :func:`applicable` holds for ``scene``; with ``direct``, also call the BSDF and the emitters
-    directly where :func:`direct_targets` allows it (``integrator.escape_direct`` says whether).
-    Returns whether it patched; changes nothing otherwise."""
+    directly where :func:`direct_targets` allows it (``integrator.escape_direct``: the
+    :class:`DirectTargets`, or None). Returns whether it patched; changes nothing otherwise."""
     if not applicable(integrator, scene):
         return False
-    integrator._escape_direct = direct_targets(scene) if direct else None
-    integrator.escape_direct = integrator._escape_direct is not None
+    integrator.escape_direct = direct_targets(scene) if direct else None
     integrator.sample = types.MethodType(_sample, integrator)
     integrator.escape_rays = True
     return True
@@ -146,14 +145,14 @@ def patch_escape_rays(integrator, scene, direct: bool = False) -> bool:
 def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, project=False,
             si_shade=None, **kwargs):
     """``DirectProjectiveIntegrator.sample`` of Mitsuba 3.9 with the changes of the module
-    docstring (escape rays; with ``self._escape_direct``, direct calls); the rest is that code,
+    docstring (escape rays; with ``self.escape_direct``, direct calls); the rest is that code,
     kept line for line so that it can be compared."""
     import drjit as dr
     import mitsuba as mi
     from mitsuba.ad.integrators.common import mis_weight
 
     del depth, δL, state_in, kwargs
-    direct = getattr(self, "_escape_direct", None)  # DirectTargets: no virtual calls
+    direct = getattr(self, "escape_direct", None)  # DirectTargets: no virtual calls
     primal = mode == dr.ADMode.Primal
     ignore_ray = si_shade is not None
     bsdf_ctx = mi.BSDFContext()

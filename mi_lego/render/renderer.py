@@ -153,7 +153,7 @@ class Renderer:
     def escape_direct(self) -> bool:
         """Whether the integrator also calls the BSDF and the emitters directly
         (:func:`~mi_lego.render.escape.direct_targets`)."""
-        return self.escape_rays and bool(getattr(self.integrator, "escape_direct", False))
+        return self.escape_rays and getattr(self.integrator, "escape_direct", None) is not None
 
     def _make_integrator(self, integrator):
         mi = self.mi

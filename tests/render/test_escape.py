@@ -72,7 +72,7 @@ def test_forward_bit_identical_to_mitsuba(lights, direct):
     stock = scene.integrator()
     fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
     assert patch_escape_rays(fast, scene, direct=direct) and getattr(fast, "escape_rays", False)
-    assert fast.escape_direct == (direct and lights != "envmap (sampled)")
+    assert (fast.escape_direct is not None) == (direct and lights != "envmap (sampled)")
     for seed in (0, 5):
         a = np.array(mi.render(scene, integrator=stock, seed=seed))
         b = np.array(mi.render(scene, integrator=fast, seed=seed))
@@ -93,7 +93,7 @@ def test_gradients_equal_mitsuba_for_lights_and_albedo(direct):
     keys = ["amb.radiance.value", "sun.irradiance.value", ("mat" if direct else "ball.bsdf") + ".reflectance.value"]
     stock = scene.integrator()
     fast = mi.load_dict({"type": "direct_projective", "sppc": 4, "sppp": 4, "sppi": 0})
-    assert patch_escape_rays(fast, scene, direct=direct) and fast.escape_direct == direct
+    assert patch_escape_rays(fast, scene, direct=direct) and (fast.escape_direct is not None) == direct
     g_img = mi.TensorXf(np.random.default_rng(1).normal(size=(32, 40, 3)).astype(np.float32))
     out = []
     for integ in (stock, fast):
