@@ -31,7 +31,9 @@ iteration):
 - the Monte Carlo bound: the rays one iteration traces (counted by type in an instrumented
   pass) divided by this machine's measured ray throughput in the same scene (bare BVH
   queries: primary rays, secondary rays, shadow tests), i.e. the time that tracing alone
-  would take at 100 % efficiency;
+  would take at 100 % efficiency; the bare queries are timed once before the rounds and again
+  at the end of every round, and the "paired" ratio divides each round's iteration by the
+  bound of its own round;
 - a ``dr.freeze`` check: a frozen 10-view forward replayed while the face moves, compared
   with the unrecorded renders.
 
@@ -221,11 +223,13 @@ def _count_rays(r, v, it: int) -> dict:
     return counts
 
 
-def ray_throughput(r, v, reps: int = 3) -> dict:
-    """Rays / second of bare BVH queries in ``r``'s scene with face ``v``: primary rays
-    (camera rays of every view at the renderer's res and spp, coherent), secondary rays
+def ray_probe(r, v):
+    """Bare BVH queries in ``r``'s scene with face ``v``, prepared once: primary rays (camera
+    rays of every view at the renderer's res and spp, coherent), secondary rays
     (cosine-distributed from the primary hits), shadow tests (hits -> the key light) and escape
-    tests (the secondary rays as occlusion tests, as render.escape traces BSDF rays)."""
+    tests (the secondary rays as occlusion tests, as render.escape traces BSDF rays). Returns
+    ``measure(reps) -> {kind: rays / second}`` (each query timed ``reps`` times, the fastest kept),
+    which can be called again later (the benchmark's rounds) on the same rays."""
     import drjit as dr
     import mitsuba as mi
 
@@ -235,8 +239,7 @@ def ray_throughput(r, v, reps: int = 3) -> dict:
         r._write_cameras(st)
         r.params.update()
     light = -np.asarray(st.light if st.light is not None else [0, 0, 1], dtype=np.float64)
-    out = {"primary": [], "secondary": [], "shadow": [], "escape": []}
-    n = {"primary": 0, "secondary": 0, "shadow": 0, "escape": 0}
+    queries = []  # (kind, query, rays)
     for sensor in r.sensors:
         res, spp = r.res, r.spp
         idx = dr.arange(mi.UInt32, res * res * spp)
@@ -257,14 +260,30 @@ def ray_throughput(r, v, reps: int = 3) -> dict:
         sec = mi.Ray3f(p + nrm * 1e-4, frame.to_world(dr.gather(mi.Vector3f, d2, idh)))
         shd = mi.Ray3f(p + nrm * 1e-4, mi.Vector3f(*[float(x) for x in light]))
         dr.eval(sec, shd)
-        for kind, fn, rays in (("primary", lambda: r.scene.ray_intersect_preliminary(ray, coherent=True), ray),
-                               ("secondary", lambda: r.scene.ray_intersect_preliminary(sec, coherent=False), sec),
-                               ("shadow", lambda: r.scene.ray_test(shd), shd),
-                               ("escape", lambda: r.scene.ray_test(sec), sec)):
-            best = min(_timed_eval(fn) for _ in range(reps))
-            out[kind].append(best)
+        queries += [("primary", lambda ray=ray: r.scene.ray_intersect_preliminary(ray, coherent=True), ray),
+                    ("secondary", lambda sec=sec: r.scene.ray_intersect_preliminary(sec, coherent=False), sec),
+                    ("shadow", lambda shd=shd: r.scene.ray_test(shd), shd),
+                    ("escape", lambda sec=sec: r.scene.ray_test(sec), sec)]
+
+    def measure(reps: int = 3) -> dict:
+        secs = {"primary": 0.0, "secondary": 0.0, "shadow": 0.0, "escape": 0.0}
+        n = dict.fromkeys(secs, 0)
+        for kind, fn, rays in queries:
+            secs[kind] += min(_timed_eval(fn) for _ in range(reps))
             n[kind] += dr.width(rays.o)
-    return {k: n[k] / sum(out[k]) for k in out}
+        return {k: n[k] / secs[k] for k in secs}
+
+    return measure
+
+
+def ray_throughput(r, v, reps: int = 3) -> dict:
+    """Rays / second of bare BVH queries in ``r``'s scene with face ``v`` (:func:`ray_probe`)."""
+    return ray_probe(r, v)(reps)
+
+
+def bound_seconds(counts: dict, throughput: dict) -> float:
+    """Seconds the rays ``counts`` (kind -> rays per iteration) take at ``throughput``."""
+    return sum(counts[k] / throughput[k] for k in counts)
 
 
 def _timed_eval(fn) -> float:
@@ -282,10 +301,10 @@ def mc_bound(region, rig, res, spp, sppc, sppp) -> dict:
     m, r, _ = _renderer(region, rig, res, spp, sppc, sppp)
     v = m.neutral[None].clone()
     counts = _count_rays(r, v, 1)
-    thr = ray_throughput(r, v)
-    bound = sum(counts[k] / thr[k] for k in counts)
+    measure = ray_probe(r, v)
+    thr = measure()
     return {"rays": counts, "rays_total": sum(counts.values()), "throughput_rays_per_s": thr,
-            "bound_s": bound}
+            "bound_s": bound_seconds(counts, thr), "measure": measure}
 
 
 def freeze_check(region, rig, res, spp, sppc, sppp, calls: int = 6) -> dict:
@@ -360,11 +379,14 @@ def naive_path(region: str, rig: str, res: int, spp: int, sppc: int, sppp: int):
     return m.neutral[None].clone(), call, "naive: mi.load_file + dr.wrap(mi.render) per view"
 
 
-def bench_paths(paths: dict, rounds: int) -> dict:
+def bench_paths(paths: dict, rounds: int, probe=None) -> tuple[dict, list]:
     """Time ``paths`` (name -> (verts, call, description)) interleaved: one first call each,
     then ``rounds`` rounds of one iteration per path, so that a drifting machine (shared
-    CPU) affects all paths alike. A new face (+1e-3 per iteration), seed and jitter every call."""
+    CPU) affects all paths alike. A new face (+1e-3 per iteration), seed and jitter every call.
+    ``probe()`` (e.g. the Monte Carlo bound's bare ray queries), if given, runs once at the end
+    of every steady round. Returns (per-path timings, the probe's value per round)."""
     out = {k: {"first": None, "steady": [], "what": d} for k, (_, _, d) in paths.items()}
+    probes = []
     it = 0
     for rnd in range(rounds + 1):
         for name, (v0, call, _) in paths.items():
@@ -378,9 +400,12 @@ def bench_paths(paths: dict, rounds: int) -> dict:
             else:
                 out[name]["steady"].append(row)
             print(name, rnd, json.dumps({k: round(x, 3) for k, x in row.items()}), flush=True)
+        if rnd and probe is not None:
+            probes.append(float(probe()))
+            print("probe", rnd, round(probes[-1], 3), flush=True)
     for name, o in out.items():
         o["steady_median"] = {k: statistics.median(x[k] for x in o["steady"]) for k in o["steady"][0]}
-    return out
+    return out, probes
 
 
 def paired_ratio(times: list[float], base: list[float]) -> tuple[float, float, float]:
@@ -447,11 +472,27 @@ def targets(data: dict) -> list[tuple[str, float, float, bool]]:
     naive = row["paths"]["naive"]["steady_median"]["fwdbwd_s"] if "naive" in row["paths"] else float("nan")
     first = data["first_call"]["warm"]["fwdbwd_s"]
     ratio = fused / data["bound"]["bound_s"]  # the steady iteration (the profiled one adds syncs)
+    paired = bound_paired(data)
     out = [("steady fwd+bwd s", fused, TARGETS["steady_fwdbwd_s"], fused <= TARGETS["steady_fwdbwd_s"]),
            ("first call fwd+bwd s (warm kernel cache)", first, TARGETS["first_call_s"], first <= TARGETS["first_call_s"]),
            ("naive / fused", naive / fused, TARGETS["speedup_vs_naive"], naive / fused >= TARGETS["speedup_vs_naive"]),
-           ("steady iteration / Monte Carlo bound", ratio, TARGETS["bound_ratio"], ratio <= TARGETS["bound_ratio"])]
+           ("steady iteration / Monte Carlo bound (bound measured once, best of 3, before the rounds)",
+            ratio, TARGETS["bound_ratio"], ratio <= TARGETS["bound_ratio"])]
+    if paired is not None:
+        out.append(("steady iteration / Monte Carlo bound, paired: median over the rounds of each "
+                    f"round's iteration / the bound timed in that round (IQR {paired[0]:.2f}-{paired[2]:.2f})",
+                    paired[1], TARGETS["bound_ratio"], paired[1] <= TARGETS["bound_ratio"]))
     return out
+
+
+def bound_paired(data: dict):
+    """(lower quartile, median, upper quartile) over the rounds of the default path's iteration
+    divided by the Monte Carlo bound timed at the end of the same round; None for runs without."""
+    rounds = data.get("bound", {}).get("rounds_bound_s")
+    if not rounds:
+        return None
+    row = next((r for r in data["bench"] if r["verts"] == 11248), data["bench"][-1])
+    return paired_ratio([x["fwdbwd_s"] for x in row["paths"]["fused"]["steady"]], rounds)
 
 
 def write_md(path: Path, data: dict) -> None:
@@ -520,6 +561,15 @@ def write_md(path: Path, data: dict) -> None:
         lines += ["", f"Profiled iteration / bound: {pr['wall'] / bd['bound_s']:.2f}x "
                   f"(steady iteration from the interleaved table / bound: "
                   f"{data['bench'][-1]['paths']['fused']['steady_median']['fwdbwd_s'] / bd['bound_s']:.2f}x)."]
+        q = bound_paired(data)
+        if q is not None:
+            rb = bd["rounds_bound_s"]
+            lines += ["", f"The same bare queries timed again at the end of every steady round (best of 3 each "
+                      f"time): bound {min(rb):.3f}-{max(rb):.3f} s over the {len(rb)} rounds (median "
+                      f"{statistics.median(rb):.3f}); the default path's iteration over the bound of its own round: "
+                      f"median **{q[1]:.2f}x** (IQR {q[0]:.2f}-{q[2]:.2f}). The bound above was timed once, "
+                      "before the rounds: on a host whose speed drifts, the two sides of its ratio come from "
+                      "different minutes."]
         fz = data.get("freeze")
         if fz:
             lines += ["", "## `dr.freeze` check", "",
@@ -607,6 +657,12 @@ def main() -> int:
         med = sorted(warm_runs, key=lambda r: r["fwdbwd_s"])[len(warm_runs) // 2]
         data["first_call"] = {"cold": cold, "warm": dict(med, runs=warm_runs)}
         print("first call", json.dumps(data["first_call"]), flush=True)
+        # The bound's rays are counted and its bare queries prepared before the rounds, so that
+        # they are timed again at the end of every round: a bound measured at the same minutes as
+        # the iterations it is compared with (this shared host drifts 1.5x within minutes).
+        bound = mc_bound("head", *settings)
+        measure = bound.pop("measure")
+        print("bound", json.dumps(bound), flush=True)
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
@@ -621,15 +677,17 @@ def main() -> int:
 
             sort_default = adjoint.SORT_TILE
             try:
-                res = bench_paths(paths, a.rounds)
+                probe = (lambda: bound_seconds(bound["rays"], measure())) if region == "head" else None
+                res, probes = bench_paths(paths, a.rounds, probe)
             finally:
                 adjoint.SORT_TILE = sort_default  # the paths set it per call
             data["bench"].append({"region": region, "verts": int(paths["fused"][0].shape[1]), "paths": res,
                                   "peak_rss_mb_after": peak_rss_mb()})
+            if probes:
+                bound["rounds_bound_s"] = probes
         data["profile"] = profile("head", *settings)
         print("profile", json.dumps(data["profile"]), flush=True)
-        data["bound"] = mc_bound("head", *settings)
-        print("bound", json.dumps(data["bound"]), flush=True)
+        data["bound"] = bound
         data["freeze"] = freeze_check("head", *settings)
         print("freeze", json.dumps(data["freeze"]), flush=True)
         if not a.no_naive:

@@ -219,9 +219,10 @@ class Renderer:
             self.profile[name] = self.profile.get(name, 0.0) + time.perf_counter() - t
 
     # -- scene updates -----------------------------------------------------------------
-    def _write_mesh(self, verts) -> None:
-        """Write positions (mi.Float of 3V, may carry AD), our normals and, once, the faces;
-        then ``params.update()`` (rebuilds the acceleration structure)."""
+    def _write_mesh(self, verts, normals: bool = True) -> None:
+        """Write positions (mi.Float of 3V, may carry AD), our normals (unless ``normals`` is
+        False: the caller writes them) and, once, the faces; then ``params.update()`` (rebuilds
+        the acceleration structure)."""
         mi = self.mi
         self._resident = None
         if self._faces_dirty:
@@ -232,18 +233,37 @@ class Renderer:
         with self._phase("bvh"):
             self.params[self._kpos] = verts
             self.params.update()
-        with self._phase("normals"):
-            self._write_normals(verts)
+        if normals:
+            with self._phase("normals"):
+                self._write_normals(verts)
 
-    def _write_normals(self, verts) -> None:
-        """Set smooth vertex normals computed from ``verts`` (differentiably) by gathers in a
-        fixed order: Mitsuba's own recomputation scatters with atomics, whose summation
-        order varies between runs on 2+ threads and broke bit-identical renders."""
+    def _write_normals(self, verts, leaf: bool = False):
+        """Set smooth vertex normals computed from ``verts`` (:meth:`_normals`); with ``leaf``,
+        detached and gradient-enabled of their own (the backward pass collects every view's
+        normal gradient in them and carries the sum to the positions once,
+        :meth:`_normals_backward`). Returns the normals written (mi.Float 3V) or None when the
+        rig's mesh has no vertex normals."""
+        import drjit as dr
+
+        if self._knrm is None:
+            return None
+        if leaf:
+            with dr.suspend_grad():
+                n = self._normals(verts)
+            dr.enable_grad(n)
+        else:
+            n = self._normals(verts)
+        self.params[self._knrm] = n
+        self.params.update()  # normals only: cheap, no rebuild
+        return n
+
+    def _normals(self, verts):
+        """Smooth vertex normals (mi.Float 3V) of ``verts`` (mi.Float 3V), differentiable, by
+        gathers in a fixed order: Mitsuba's own recomputation scatters with atomics, whose
+        summation order varies between runs on 2+ threads and broke bit-identical renders."""
         import drjit as dr
 
         mi = self.mi
-        if self._knrm is None:
-            return
         f = self._faces_dr
         i0 = dr.arange(mi.UInt32, dr.width(f) // 3) * 3
         a, b, c = (dr.gather(mi.Point3f, verts, dr.gather(mi.UInt32, f, i0 + k)) for k in range(3))
@@ -253,8 +273,19 @@ class Renderer:
         nf = dr.width(f) // 3
         for col in self._inc_dr:
             n += dr.gather(mi.Vector3f, fn, col, active=col < nf)
-        self.params[self._knrm] = dr.ravel(dr.normalize(n))
-        self.params.update()  # normals only: cheap, no rebuild
+        return dr.ravel(dr.normalize(n))
+
+    def _normals_backward(self, verts, leaf) -> None:
+        """Add to ``verts``' gradient what the gradient accumulated in the normals ``leaf``
+        (:meth:`_write_normals` with ``leaf``) says: one traversal of the normals for all views."""
+        import drjit as dr
+
+        g = dr.grad(leaf)
+        dr.disable_grad(leaf)
+        n = self._normals(verts)
+        dr.set_grad(n, g)
+        dr.enqueue(dr.ADMode.Backward, n)
+        dr.traverse(dr.ADMode.Backward)
 
     def _write_cameras(self, state: CallState) -> None:
         with self._phase("cameras"):
@@ -380,19 +411,19 @@ class Renderer:
             if resident is not None and st is resident[0]:
                 v = resident[1]  # already in the scene, gradient-enabled: no rebuild
                 dr.clear_grad(v)
-                self._write_normals(v)
             else:
                 v = owned(mi.Float, st.verts.reshape(-1))
                 dr.enable_grad(v)
-                self._write_mesh(v)
+                self._write_mesh(v, normals=False)
+            # The normals as a leaf of their own: each view's traversal frees the AD edges it
+            # used, so normals attached to the positions would have to be rebuilt before every
+            # view; the leaf collects all views' normal gradients instead, and one traversal of
+            # the normals carries their sum to the positions (_normals_backward).
+            with self._phase("normals"):
+                n_leaf = self._write_normals(v, leaf=True)
             self._write_cameras(st)
             self.params.update()
-            for k, i in enumerate(live):
-                if k:
-                    # render_backward's traversal frees the AD edges positions -> normals;
-                    # rebuild them (cheap, no acceleration-structure rebuild) so the next
-                    # view's shading gradient reaches the vertices too.
-                    self._write_normals(v)
+            for i in live:
                 with self._phase("interop"):
                     g = grad[b, i]
                     if self.integrator_channels() > 3:
@@ -406,6 +437,9 @@ class Renderer:
                     else:
                         self.integrator.render_backward(self.scene, self.params, g,
                                                         sensor=self.sensors[i], seed=seed_grad, spp=0)
+            if n_leaf is not None:
+                with self._phase("normals"):
+                    self._normals_backward(v, n_leaf)
             with self._phase("interop"):
                 out[b] = dr.grad(v).torch().reshape(-1, 3)
             # The scene keeps the AD-attached positions until the next call writes new ones
