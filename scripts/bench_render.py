@@ -276,11 +276,6 @@ def ray_probe(r, v):
     return measure
 
 
-def ray_throughput(r, v, reps: int = 3) -> dict:
-    """Rays / second of bare BVH queries in ``r``'s scene with face ``v`` (:func:`ray_probe`)."""
-    return ray_probe(r, v)(reps)
-
-
 def bound_seconds(counts: dict, throughput: dict) -> float:
     """Seconds the rays ``counts`` (kind -> rays per iteration) take at ``throughput``."""
     return sum(counts[k] / throughput[k] for k in counts)
