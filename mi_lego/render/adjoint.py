@@ -72,6 +72,36 @@ def _film_adjoint(film, splat, grad_in, n: int, spectrum_type):
     return g
 
 
+def _box_film_adjoint(film, grad_in, spp: int, spectrum_type):
+    """:func:`_film_adjoint` of the continuous term's splat for a box-filtered RGB film, in closed
+    form; None where that does not apply (then use :func:`_film_adjoint`).
+
+    ``sample_rays`` puts sample ``k`` at the integer position of pixel ``k // spp`` when the film's
+    filter is a box, and every sample is splatted with weight 1, so each developed pixel is the sum
+    of its ``spp`` values over their weight sum ``spp``: the gradient of sample ``k`` is
+    ``grad_in[k // spp] / spp``, read with one gather instead of a block, a develop and their
+    traversal (three of a view's backward kernels and their tracing). Same values as
+    :func:`_film_adjoint` (``tests/render/test_adjoint.py``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if not (mi.is_rgb and film.rfilter().is_box_filter() and spectrum_type is mi.Color3f):
+        return None
+    h, w = int(film.crop_size()[1]), int(film.crop_size()[0])
+    if tuple(grad_in.shape) != (h, w, 3):
+        return None
+    k = dr.arange(mi.UInt32, h * w * int(spp))
+    pix = k // int(spp)
+    g = grad_in.array
+    out = mi.Color3f(dr.gather(mi.Float, g, pix * 3), dr.gather(mi.Float, g, pix * 3 + 1),
+                     dr.gather(mi.Float, g, pix * 3 + 2))
+    return out * dr.rcp(mi.Float(int(spp)))
+
+
+#: The continuous term's film adjoint in closed form for box-filtered RGB films
+#: (:func:`_box_film_adjoint`); False: always through the film's own splat and develop.
+BOX_ADJOINT = True
+
 #: Kept silhouette samples are shaded in the order of the 8 x 8 pixel tile they land in (None:
 #: in sampling order). Their edge points are drawn at random over the whole silhouette, so in
 #: sampling order the SIMD packets of rays traced together point all over the image.
@@ -263,7 +293,9 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
                                          aovs=[], wavelengths=ray.wavelengths)
             return block
 
-        w = _film_adjoint(film, splat_cont, grad_in, dr.width(pos), type(value))
+        w = _box_film_adjoint(film, grad_in, sppc, type(value)) if BOX_ADJOINT else None
+        if w is None or dr.width(w) != dr.width(pos):
+            w = _film_adjoint(film, splat_cont, grad_in, dr.width(pos), type(value))
         dr.set_grad(value, w)
         dr.enqueue(dr.ADMode.Backward, value)
         dr.traverse(dr.ADMode.Backward)

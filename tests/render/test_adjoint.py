@@ -68,10 +68,17 @@ def test_fused_backward_equals_mitsuba(face_renderer, terms):
         assert err <= 1e-5 * scale, (view, terms, err, scale)
 
 
-def test_fused_backward_skips_the_primal_kernels(face_renderer):
+@pytest.mark.parametrize("box", [True, False])
+def test_fused_backward_skips_the_primal_kernels(face_renderer, box, monkeypatch):
     """Stock render_backward launches two big kernels per term (the unused primal image, then
-    the adjoint); the fused one launches only the adjoints. Here sppc = sppp = 4, so both
-    terms' kernels are res^2 * 4 wide."""
+    the adjoint); the fused one launches only the adjoints. Here sppc = sppp = 4 (and no
+    compaction), so both terms' kernels are res^2 * 4 wide: with the closed-form box-filter
+    adjoint nothing is evaluated between the two terms' traversals and Dr.Jit runs both
+    adjoints in one kernel; through the film's own splat (``box`` False), that splat's
+    evaluation separates them."""
+    from mi_lego.render import adjoint
+
+    monkeypatch.setattr(adjoint, "BOX_ADJOINT", box)
     r = face_renderer
     n_samples = 32 * 32 * 4
     g = np.ones((32, 32, 3), np.float32)
@@ -87,7 +94,7 @@ def test_fused_backward_skips_the_primal_kernels(face_renderer):
             dr.set_flag(dr.JitFlag.KernelHistory, False)
         counts[fused] = sum(1 for k in hist if str(k["type"]).endswith("JIT") and k["size"] == n_samples
                             and k["operation_count"] > 500)
-    assert counts == {False: 4, True: 2}, counts
+    assert counts == {False: 4, True: 1 if box else 2}, counts
 
 
 def test_non_fusable_integrators_fall_back(small_sphere):
@@ -242,3 +249,43 @@ def test_kept_silhouette_samples_are_the_same_set_in_tile_order(face_renderer, m
         assert np.all(np.diff(k8.astype(np.int64)) >= 0), view
         np.testing.assert_array_equal(np.unique(p0, axis=0), np.unique(p8, axis=0))
     dr.disable_grad(v)
+
+
+@pytest.mark.parametrize("spp", [4, 3])
+def test_box_film_adjoint_equals_the_films_own(face_renderer, spp):
+    """The continuous term's film adjoint in closed form (box filter: sample k -> pixel k // spp,
+    weight sum spp) gives the same values as splatting through the film and developing it."""
+    import mitsuba as mi
+
+    from mi_lego.render.adjoint import _box_film_adjoint, _film_adjoint
+
+    r = face_renderer
+    integ, sensor = r.integrator, r.sensors[0]
+    film = sensor.film()
+    assert film.rfilter().is_box_filter()
+    g = mi.TensorXf(np.random.default_rng(spp).normal(size=(r.res, r.res, 3)).astype(np.float32))
+    sampler, _ = integ.prepare(sensor, 5, spp, [])
+    ray, _, pos = integ.sample_rays(r.scene, sensor, sampler)
+
+    def splat(x):
+        block = film.create_block()
+        type(integ)._splat_to_block(block, film, pos, value=x, weight=1.0, alpha=mi.Float(1), aovs=[],
+                                     wavelengths=ray.wavelengths)
+        return block
+
+    want = np.array(_film_adjoint(film, splat, g, dr.width(pos), mi.Color3f))
+    got = np.array(_box_film_adjoint(film, g, spp, mi.Color3f))
+    assert got.shape == want.shape == (3, r.res * r.res * spp)
+    assert np.abs(want).max() > 0.1
+    np.testing.assert_array_equal(got, want)
+
+
+def test_box_film_adjoint_declines_other_filters():
+    import mitsuba as mi
+
+    from mi_lego.render.adjoint import _box_film_adjoint
+
+    film = mi.load_dict({"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "gaussian"}})
+    assert _box_film_adjoint(film, mi.TensorXf(np.zeros((8, 8, 3), np.float32)), 4, mi.Color3f) is None
+    box = mi.load_dict({"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}})
+    assert _box_film_adjoint(box, mi.TensorXf(np.zeros((4, 8, 3), np.float32)), 4, mi.Color3f) is None  # wrong shape
