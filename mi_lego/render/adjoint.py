@@ -90,12 +90,8 @@ def _box_film_adjoint(film, grad_in, spp: int, spectrum_type):
     h, w = int(film.crop_size()[1]), int(film.crop_size()[0])
     if tuple(grad_in.shape) != (h, w, 3):
         return None
-    k = dr.arange(mi.UInt32, h * w * int(spp))
-    pix = k // int(spp)
-    g = grad_in.array
-    out = mi.Color3f(dr.gather(mi.Float, g, pix * 3), dr.gather(mi.Float, g, pix * 3 + 1),
-                     dr.gather(mi.Float, g, pix * 3 + 2))
-    return out * dr.rcp(mi.Float(int(spp)))
+    pix = dr.arange(mi.UInt32, h * w * int(spp)) // int(spp)
+    return dr.gather(mi.Color3f, grad_in.array, pix) * dr.rcp(mi.Float(int(spp)))
 
 
 #: The continuous term's film adjoint in closed form for box-filtered RGB films
