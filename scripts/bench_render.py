@@ -11,8 +11,11 @@ settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face 
 iteration):
 - ``fused``: the Renderer as shipped (backward through render_backward_fused, BSDF rays as
   occlusion tests and the rig's one BSDF and emitters called directly: mi_lego.render.escape);
-- ``fused, virtual calls``: the same with the BSDF and emitters reached through Mitsuba's
-  virtual calls (the default until 23 December night), to show what the direct calls buy;
+- ``fused, mesh virtual call``: the same with the face mesh's surface interactions computed
+  through Mitsuba's virtual call over the scene's shapes (the default until 24 December), to
+  show what calling the mesh directly buys;
+- ``fused, virtual calls``: the same with the BSDF, the emitters and the mesh reached through
+  Mitsuba's virtual calls (the default until 23 December night), to show what the direct calls buy;
 - ``fused, sampling order``: the same with the visible silhouette samples shaded in sampling
   order (``adjoint.SORT_TILE = None``; the default until 23 December evening), to show what the
   tile order buys;
@@ -79,7 +82,8 @@ def timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escape=True, direct=True):
+def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escape=True, direct=True,
+              direct_shape=True):
     from mi_lego.face import FaceModel
     from mi_lego.render import Renderer
     from mi_lego.render.escape import patch_escape_rays
@@ -89,25 +93,30 @@ def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escap
                                           groups=m.vertex_groups, threads=2, escape_rays=escape))
     if escape and not direct:  # escape rays through Mitsuba's virtual calls (the 23 December default)
         patch_escape_rays(r.integrator, r.scene, direct=False)
+    if r.escape_direct and not direct_shape:  # the mesh through Mitsuba's virtual calls (the 24 December default)
+        r.integrator.escape_direct.shape = None
     r.fused_backward = fused
     r.compact_silhouette = compact
     return m, r, t_init
 
 
 def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True,
-                   escape: bool = True, sort_tile: int | None = 8, direct: bool = True):
+                   escape: bool = True, sort_tile: int | None = 8, direct: bool = True, direct_shape: bool = True):
     """(verts (1, V, 3), call(v, it) -> images, description) through mi_lego's Renderer; the
     call sets ``mi_lego.render.adjoint.SORT_TILE`` (read by the backward that follows it)."""
     from mi_lego.render import adjoint
 
-    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape, direct)
+    m, r, _ = _renderer(region, rig, res, spp, sppc, sppp, fused, compact, escape, direct, direct_shape)
+    calls = "escape rays, virtual calls"
+    if r.escape_direct:
+        calls = ("escape rays, direct calls (mesh included)" if r.integrator.escape_direct.shape is not None
+                 else "escape rays, direct calls (mesh through a virtual call)")
     parts = ["fused backward" if fused else "Mitsuba's render_backward",
-             ("escape rays, direct calls" if r.escape_direct else "escape rays, virtual calls") if r.escape_rays
-             else "Mitsuba's direct_projective sample"]
+             calls if r.escape_rays else "Mitsuba's direct_projective sample"]
     if fused:
         parts.append(("visible silhouette samples in tile order" if sort_tile else
                       "visible silhouette samples in sampling order") if compact else "every silhouette sample shaded")
-    default = fused and compact and escape and sort_tile == 8 and direct
+    default = fused and compact and escape and sort_tile == 8 and direct and direct_shape
     what = "Renderer, " + ", ".join(parts) + (" (the default)" if default else "")
 
     def call(v, it):
@@ -193,7 +202,9 @@ def _count_rays(r, v, it: int) -> dict:
         return orig["ray_intersect"](self, ray, *a, **k)
 
     def ray_intersect_preliminary(self, ray, *a, **k):
-        counts["secondary"] += n_active(ray, k.get("active", True))
+        # render.escape's direct mesh call traces the camera rays here (coherent=True)
+        coherent = k.get("coherent", a[0] if a else False)
+        counts["primary" if coherent else "secondary"] += n_active(ray, k.get("active", a[1] if len(a) > 1 else True))
         return orig["ray_intersect_preliminary"](self, ray, *a, **k)
 
     def ray_test(self, ray, *a, **k):
@@ -572,7 +583,9 @@ def write_md(path: Path, data: dict) -> None:
                       f"calls: max |frozen - unrecorded| per call {['%.3g' % d for d in fz['max_abs_diff_per_call']]} "
                       f"({fz['recordings']} recordings); forward {fz['frozen_fwd_s_median']:.3f} s frozen vs "
                       f"{fz['plain_fwd_s_median']:.3f} s unrecorded. "
-                      + ("Bit-identical." if fz["bit_identical"] else
+                      + ("Bit-identical (since the mesh is called directly; docs/render.md). The renderer "
+                         "still does not freeze: the forward gains nothing from it here, and Mitsuba's projective "
+                         "integrators refuse to run in a frozen backward." if fz["bit_identical"] else
                          "**Replays render stale geometry, so the renderer does not freeze.**")]
         lines += ["", "## Targets (issue 18)", "", "| what | measured | target | met |", "|---|---|---|---|"]
         for what, got, want, ok in targets(data):
@@ -661,6 +674,7 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, mesh virtual call": optimized_path(region, *settings, fused=True, direct_shape=False),
                      "fused, virtual calls": optimized_path(region, *settings, fused=True, direct=False),
                      "fused, sampling order": optimized_path(region, *settings, fused=True, sort_tile=None),
                      "fused, Mitsuba sample": optimized_path(region, *settings, fused=True, escape=False),

@@ -248,7 +248,9 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
             active = valid & dr.any(dL != 0)
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.p, si.prim_index, si.uv = ss.p, ss.prim_index, ss.uv
-        motion = dr.dot(ss.shape.differential_motion(dr.detach(si), active), ss.n)
+        direct = getattr(integ, "escape_direct", None)  # the only mesh called directly, no virtual call
+        motion = dr.dot(ss.shape.differential_motion(dr.detach(si), active) if direct is None
+                        else direct.differential_motion(ss, dr.detach(si), active), ss.n)
         value = dL * motion * dr.rcp(ss.pdf) * J * dr.rcp(mi.ScalarFloat(spp_p))
         with dr.suspend_grad():
             it = dr.zeros(mi.Interaction3f)

@@ -19,8 +19,11 @@ terms, the fused backward) calls ``sample`` and so takes the cheaper rays too.
 one object: one BSDF for every shape, exactly one emitter with a positive sampling weight (the
 only one emitter sampling can pick) and the environment for escaped rays (:func:`direct_targets`).
 Dr.Jit compiles a virtual call as a dispatch over the instances present in each SIMD packet,
-and its adjoint as another; a direct call is inlined. The same values again (bit-identical
-images). Not for scenes whose emitter parameters carry gradients (the photometric fit): there a
+and its adjoint as another; a direct call is inlined. When the scene's only shape is a mesh
+(the rigs' face), the surface interaction of a hit is computed by a direct call to that mesh
+too: at the nearest hit of every traced ray, and for the primary-silhouette term's foreground and motion
+(:meth:`DirectTargets.surface_interaction`, :func:`_radiance_difference`). The same values again
+(bit-identical images). Not for scenes whose emitter parameters carry gradients (the photometric fit): there a
 direct call broadcasts the parameters, and their adjoints need reductions of their own (its
 256 px step took twice as long).
 """
@@ -60,12 +63,60 @@ def applicable(integrator, scene) -> bool:
 class DirectTargets:
     """The objects :func:`_sample` calls directly (see :func:`direct_targets`)."""
 
-    def __init__(self, bsdf, emitter, emitter_index: int, env, env_index: int):
+    def __init__(self, bsdf, emitter, emitter_index: int, env, env_index: int, shape=None):
         import mitsuba as mi
 
         self.bsdf, self.emitter, self.emitter_index = bsdf, emitter, emitter_index
         self.env, self.env_index = env, env_index
         self.emitter_infinite = mi.has_flag(emitter.flags(), mi.EmitterFlags.Infinite)
+        #: the scene's only shape when it is a mesh (else None: the shape is reached through
+        #: Mitsuba's virtual calls); set it to None to go back to them
+        self.shape = shape
+
+    def ray_intersect(self, scene, ray, ray_flags, coherent, active):
+        """``scene.ray_intersect(ray, ray_flags, coherent, active)``: Embree's preliminary
+        intersection, then :meth:`surface_interaction`."""
+        if self.shape is None:
+            return scene.ray_intersect(ray, ray_flags=ray_flags, coherent=coherent, active=active)
+        pi = scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
+        return self.surface_interaction(pi, ray, ray_flags, active)
+
+    def surface_interaction(self, pi, ray, ray_flags, active):
+        """``pi.compute_surface_interaction(ray, ray_flags, active)`` for a scene whose only shape
+        is the mesh ``self.shape``: the mesh's ``compute_surface_interaction`` called directly
+        (Mitsuba calls it through the shape pointer, a virtual call), then what Mitsuba 3.9's
+        ``PreliminaryIntersection::compute_surface_interaction`` and
+        ``SurfaceInteraction::finalize_surface_interaction`` do after it, in the same order.
+        Lanes that are not ``active`` or miss get what the virtual call gives them (zeros, t = inf)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        if self.shape is None:
+            return pi.compute_surface_interaction(ray, ray_flags, active)
+        act = active & pi.is_valid()
+        si = self.shape.compute_surface_interaction(ray, pi, ray_flags, act)
+        # the mesh's masked gathers give zero vertex normals on inactive lanes, whose normalised
+        # shading normal is NaN; a virtual call returns zeros there
+        si.sh_frame.n = dr.select(act, si.sh_frame.n, 0.0)
+        si.t = dr.select(act, si.t, dr.inf)
+        act &= si.is_valid()
+        si.shape = dr.select(act, pi.shape, dr.zeros(mi.ShapePtr))
+        si.instance = dr.zeros(mi.ShapePtr)
+        si.prim_index = pi.prim_index
+        si.time = ray.time
+        si.wavelengths = ray.wavelengths
+        if ray_flags & mi.RayFlags.ShadingFrame:
+            si.initialize_sh_frame()
+        si.wi = dr.select(act, si.to_local(-ray.d), -ray.d)
+        si.duv_dx = dr.zeros(mi.Vector2f)
+        si.duv_dy = dr.zeros(mi.Vector2f)
+        return si
+
+    def differential_motion(self, ss, si, active):
+        """``ss.shape.differential_motion(si, active)`` by a direct call to the only mesh."""
+        if self.shape is None:
+            return ss.shape.differential_motion(si, active)
+        return self.shape.differential_motion(si, active)
 
     def sample_emitter_direction(self, scene, si, sample, active):
         """``scene.sample_emitter_direction(si, sample, test_visibility=True, active)`` for a scene
@@ -109,7 +160,9 @@ class DirectTargets:
 def direct_targets(scene) -> DirectTargets | None:
     """What :func:`_sample` may call directly in ``scene`` (on top of :func:`applicable`): one
     BSDF object shared by every shape, exactly one emitter with a positive sampling weight, and
-    the environment emitter (or none) for escaped rays. None when that does not hold."""
+    the environment emitter (or none) for escaped rays; and the shape, when the scene has only
+    one and it is a mesh (``DirectTargets.shape``, else None). None when the BSDF and emitter
+    conditions do not hold."""
     shapes = list(scene.shapes())
     if not shapes:
         return None
@@ -126,7 +179,8 @@ def direct_targets(scene) -> DirectTargets | None:
         env_index = next((i for i, e in enumerate(emitters) if e is env), -1)
         if env_index < 0 or env_index == sampled[0]:
             return None
-    return DirectTargets(bsdf, emitters[sampled[0]], sampled[0], env, env_index)
+    shape = shapes[0] if len(shapes) == 1 and shapes[0].is_mesh() else None
+    return DirectTargets(bsdf, emitters[sampled[0]], sampled[0], env, env_index, shape)
 
 
 def patch_escape_rays(integrator, scene, direct: bool = False) -> bool:
@@ -138,6 +192,10 @@ def patch_escape_rays(integrator, scene, direct: bool = False) -> bool:
         return False
     integrator.escape_direct = direct_targets(scene) if direct else None
     integrator.sample = types.MethodType(_sample, integrator)
+    if integrator.escape_direct is not None and integrator.escape_direct.shape is not None:
+        integrator.sample_radiance_difference = types.MethodType(_radiance_difference, integrator)
+    else:
+        vars(integrator).pop("sample_radiance_difference", None)
     integrator.escape_rays = True
     return True
 
@@ -163,7 +221,10 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
         si = si_shade
     else:
         with dr.resume_grad(when=not primal):
-            si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True, active=active)
+            if direct is None:
+                si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True, active=active)
+            else:
+                si = direct.ray_intersect(scene, ray, mi.RayFlags.All, True, active)
     if not self.hide_emitters:
         with dr.resume_grad(when=not primal):
             if direct is None:
@@ -248,3 +309,47 @@ def _sample(self, mode, scene, sampler, ray, depth, δL, state_in, active, proje
     if project:
         raise NotImplementedError("escape-ray sampling does not make projection seed rays (sppi > 0)")
     return L, active, [], None
+
+
+def _radiance_difference(self, scene, ss, curr_depth, sampler, wavelengths, active):
+    """``DirectProjectiveIntegrator.sample_radiance_difference`` of Mitsuba 3.9 for ``curr_depth``
+    0 with the foreground's surface interaction computed by a direct call to the scene's only mesh
+    (:meth:`DirectTargets.surface_interaction`); the rest is that code, line for line. Other depths
+    go to Mitsuba's."""
+    import drjit as dr
+    import mitsuba as mi
+
+    direct = getattr(self, "escape_direct", None)
+    if curr_depth != 0 or direct is None or direct.shape is None:
+        return type(self).sample_radiance_difference(self, scene, ss, curr_depth, sampler, wavelengths, active)
+
+    # background: the ray leaving the silhouette point away from the viewpoint
+    ray_bg = ss.spawn_ray(wavelengths)
+    radiance_bg, _, _, _ = self.sample(
+        dr.ADMode.Primal, scene, sampler, ray_bg, curr_depth, None, None, active, False, None)
+
+    # foreground: the surface at the silhouette point, shaded without a ray intersection
+    pi_fg = dr.zeros(mi.PreliminaryIntersection3f)
+    pi_fg.valid = active
+    pi_fg.t = 1
+    pi_fg.prim_index = ss.prim_index
+    pi_fg.prim_uv = ss.uv
+    pi_fg.shape = ss.shape
+    dummy_ray = mi.Ray3f(ss.p - ss.d, ss.d)
+    dummy_ray.wavelengths = wavelengths
+    si_fg = direct.surface_interaction(pi_fg, dummy_ray, mi.RayFlags.All, active)
+
+    # smooth normals can point away from the viewer near the silhouette: clamp to the visible side
+    alpha = dr.dot(si_fg.sh_frame.n, ss.d)
+    eps = dr.epsilon(alpha) * 100
+    wrong_side = active & (alpha > -eps)
+    new_sh_normal = dr.normalize(si_fg.sh_frame.n - (alpha + eps) * ss.d)
+    si_fg.sh_frame[wrong_side] = mi.Frame3f(new_sh_normal)
+    si_fg.wi[wrong_side] = si_fg.to_local(-ss.d)
+
+    radiance_fg, _, _, _ = self.sample(
+        dr.ADMode.Primal, scene, sampler, ray_bg, curr_depth, None, None, active, False, si_fg)
+
+    radiance_diff = radiance_fg - radiance_bg
+    active_diff = active & (dr.max(dr.abs(radiance_diff)) > 0)
+    return radiance_diff, active_diff

@@ -44,42 +44,49 @@ def opposite_dedges(faces: np.ndarray) -> np.ndarray:
     return out.astype(np.uint32)
 
 
-def precompute_mesh_silhouette(mesh, faces_flat, opposite, viewpoint):
+def face_normals(pos, faces_flat):
+    """Unnormalised face normals ``(p1 - p0) x (p2 - p0)``, flat (mi.Float 3F, xyz per face), of
+    the mesh with positions ``pos`` (mi.Float 3V, detached) and faces ``faces_flat`` (mi.UInt32 3F)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    f = dr.arange(mi.UInt32, dr.width(faces_flat) // 3) * 3
+    a, b, c = (dr.gather(mi.Point3f, pos, dr.gather(mi.UInt32, faces_flat, f + k)) for k in range(3))
+    return dr.ravel(dr.cross(b - a, c - a))
+
+
+def precompute_mesh_silhouette(mesh, faces_flat, opposite, viewpoint, normals=None):
     """(indices UInt32, weights Float) of ``mesh``'s silhouette edges seen from ``viewpoint``.
 
     ``faces_flat``: mi.UInt32 (3F,), ``opposite``: mi.UInt32 (3F,) from
-    :func:`opposite_dedges`, ``viewpoint``: opaque mi.Point3f. Same result as
-    ``mesh.precompute_silhouette`` without baking the viewpoint into the kernels.
+    :func:`opposite_dedges`, ``viewpoint``: opaque mi.Point3f; ``normals``: the mesh's
+    :func:`face_normals` when the caller has them (the same for every view of one geometry),
+    else computed here. Same result as ``mesh.precompute_silhouette`` without baking the
+    viewpoint into the kernels; the weights are computed for the silhouette edges only.
     """
     import drjit as dr
     import mitsuba as mi
 
     pos = dr.detach(mesh.vertex_positions_buffer())
+    if normals is None:
+        normals = face_normals(pos, faces_flat)
     n_dedge = dr.width(faces_flat)
     de = dr.arange(mi.UInt32, n_dedge)
     face = de // 3
-    k = de - face * 3
-    k1 = dr.select(k == 2, 0, k + 1)
-
-    def vtx(i):
-        return dr.gather(mi.Point3f, pos, i)
-
-    def normal(f):
-        return dr.cross(vtx(dr.gather(mi.UInt32, faces_flat, 3 * f + 1)) - vtx(dr.gather(mi.UInt32, faces_flat, 3 * f)),
-                        vtx(dr.gather(mi.UInt32, faces_flat, 3 * f + 2)) - vtx(dr.gather(mi.UInt32, faces_flat, 3 * f)))
-
-    p0 = vtx(dr.gather(mi.UInt32, faces_flat, 3 * face + k))
-    p1 = vtx(dr.gather(mi.UInt32, faces_flat, 3 * face + k1))
     opp = opposite
     boundary = opp == 0xFFFFFFFF
-    d0 = p0 - viewpoint
-    s1 = dr.dot(normal(face), d0)
-    s2 = dr.dot(normal(dr.select(boundary, face, opp // 3)), d0)
+    d0 = dr.gather(mi.Point3f, pos, dr.gather(mi.UInt32, faces_flat, de)) - viewpoint
+    s1 = dr.dot(dr.gather(mi.Vector3f, normals, face), d0)
+    s2 = dr.dot(dr.gather(mi.Vector3f, normals, dr.select(boundary, face, opp // 3)), d0)
     sil = boundary | ((s1 * s2 <= 0) & (de < opp))
-    d1 = p1 - viewpoint
-    w = dr.atan2(dr.norm(dr.cross(d0, d1)), dr.dot(d0, d1))  # subtended angle, accurate when small
     idx = dr.compress(sil)
-    return idx, dr.gather(mi.Float, w, idx)
+    # the subtended angle of each silhouette edge (accurate when small)
+    face = idx // 3
+    k = idx - face * 3
+    k1 = dr.select(k == 2, 0, k + 1)
+    d0 = dr.gather(mi.Point3f, pos, dr.gather(mi.UInt32, faces_flat, idx)) - viewpoint
+    d1 = dr.gather(mi.Point3f, pos, dr.gather(mi.UInt32, faces_flat, 3 * face + k1)) - viewpoint
+    return idx, dr.atan2(dr.norm(dr.cross(d0, d1)), dr.dot(d0, d1))
 
 
 def patch_integrator(integrator, mesh, faces: np.ndarray) -> bool:
@@ -98,6 +105,16 @@ def patch_integrator(integrator, mesh, faces: np.ndarray) -> bool:
     opposite = owned(mi.UInt32, opposite_dedges(faces))
     dr.eval(faces_flat, opposite)
     mesh_id = mesh.id()
+    # face normals of the geometry the scene holds, shared by the views of one backward pass;
+    # the positions buffer is kept with them, so that its variable index cannot be reused
+    cache = {"pos": None, "normals": None}
+
+    def normals_of(shape):
+        pos = dr.detach(shape.vertex_positions_buffer())
+        if cache["pos"] is None or cache["pos"].index != pos.index:
+            cache["pos"], cache["normals"] = pos, face_normals(pos, faces_flat)
+            dr.eval(cache["normals"])
+        return cache["normals"]
 
     def init_primarily_visible_silhouette(self, scene, sensor):
         self.primary_indices = []
@@ -108,7 +125,7 @@ def patch_integrator(integrator, mesh, faces: np.ndarray) -> bool:
         weights_per_shape = []
         for shape in scene.silhouette_shapes():
             if shape.id() == mesh_id:
-                indices, weights = precompute_mesh_silhouette(shape, faces_flat, opposite, vp)
+                indices, weights = precompute_mesh_silhouette(shape, faces_flat, opposite, vp, normals_of(shape))
             else:
                 indices, weights = shape.precompute_silhouette(mi.ScalarPoint3f(dr.slice(vp)))
             self.primary_indices.append(indices)

@@ -156,3 +156,64 @@ def test_direct_calls_only_where_one_object_is_reachable():
     # no environment: escaped rays see nothing
     t = direct_targets(_scene({"sun": _SUN}, shared_bsdf=True))
     assert t is not None and t.env is None
+
+
+def test_mesh_called_directly_only_in_a_scene_of_one_mesh(narrow_face):
+    """The surface interaction goes to the mesh by a direct call only when the scene's one shape
+    is a mesh (the rigs); two shapes, or one sphere, keep Mitsuba's virtual call over the shapes."""
+    import mitsuba as mi
+
+    assert direct_targets(_scene({"amb": _AMBIENT, "sun": _SUN}, shared_bsdf=True)).shape is None
+    ball = mi.load_dict({"type": "scene", "ball": {"type": "sphere"}, "amb": _AMBIENT, "sun": _SUN})
+    assert direct_targets(ball).shape is None
+    r = Renderer(SCENES / "single_front.xml", narrow_face.faces, res=8, spp=1)
+    assert r.integrator.escape_direct.shape is not None and r.integrator.escape_direct.shape.id() == r.mesh.id()
+    assert "sample_radiance_difference" in vars(r.integrator)
+    # re-patched without direct calls, the silhouette term is Mitsuba's again
+    assert patch_escape_rays(r.integrator, r.scene, direct=False)
+    assert "sample_radiance_difference" not in vars(r.integrator)
+
+
+def test_mesh_called_directly_same_images_gradients_and_silhouette_differences(narrow_face):
+    """The training rig with the mesh called directly against the same renderer with the mesh
+    reached through Mitsuba's virtual call (``DirectTargets.shape = None``): images bit-identical,
+    vertex gradients (fused backward: camera rays, silhouette foreground and motion) equal to
+    1e-5 of the largest entry; and the primary-silhouette radiance differences of
+    :func:`escape._radiance_difference` equal to Mitsuba's on the same samples and random numbers
+    (the foreground interaction needs ``pi.valid``: without it every lane is a miss)."""
+    import mitsuba as mi
+
+    r = Renderer(SCENES / "lego_hierarchical.xml", narrow_face.faces, res=24, spp=2, sppc=2, sppp=1,
+                 groups=narrow_face.vertex_groups)
+    direct = r.integrator.escape_direct
+    mesh = direct.shape
+    assert mesh is not None
+    imgs, grads = [], []
+    try:
+        for shape in (mesh, None):
+            direct.shape = shape
+            v = narrow_face.neutral[None].clone().requires_grad_(True)
+            img = r(v, seed=4, jitter_seed=4)
+            ((img - 0.5) ** 2).mean().backward()
+            imgs.append(img.detach())
+            grads.append(v.grad)
+    finally:
+        direct.shape = mesh
+    assert torch.equal(imgs[0], imgs[1])
+    assert grads[1].abs().max() > 0
+    assert (grads[0] - grads[1]).abs().max() <= 1e-5 * grads[1].abs().max()
+
+    integ, scene, sensor = r.integrator, r.scene, r.sensors[0]
+    integ.proj_detail.init_primarily_visible_silhouette(scene, sensor)
+    sampler, _ = integ.prepare(sensor, 7, 4, [])
+    center = sensor.world_transform() @ mi.Point3f(0)
+    ss = integ.proj_detail.sample_primarily_visible_silhouette(scene, center, sampler.next_2d(), True)
+    valid = ss.is_valid() & (ss.pdf > 0)
+    wavelengths, _ = sensor.sample_wavelengths(dr.zeros(mi.SurfaceInteraction3f), 0, valid)
+    twin = sampler.clone()
+    ref, ref_mask = type(integ).sample_radiance_difference(integ, scene, ss, 0, sampler, wavelengths, valid)
+    ours, our_mask = integ.sample_radiance_difference(scene, ss, 0, twin, wavelengths, valid)
+    ref, ours = np.array(ref), np.array(ours)
+    assert np.count_nonzero(np.any(ref != 0, axis=0)) > 100
+    np.testing.assert_array_equal(ours, ref)
+    np.testing.assert_array_equal(np.array(our_mask), np.array(ref_mask))
