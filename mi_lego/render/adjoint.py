@@ -94,8 +94,36 @@ def _box_film_adjoint(film, grad_in, spp: int, spectrum_type):
     return dr.gather(mi.Color3f, grad_in.array, pix) * dr.rcp(mi.Float(int(spp)))
 
 
-#: The continuous term's film adjoint in closed form for box-filtered RGB films
-#: (:func:`_box_film_adjoint`); False: always through the film's own splat and develop.
+def _box_silhouette_adjoint(film, grad_in, uv, valid, spectrum_type):
+    """:func:`_film_adjoint` of the primary-silhouette term's splat for a box-filtered RGB film,
+    in closed form; None where that does not apply (then use :func:`_film_adjoint`).
+
+    The term splats each sample at its film position ``uv`` (mi.Point2f, pixels) into a block
+    with normalised filter weights, and the box filter gives the whole weight to pixel
+    ``floor(uv)`` (also for positions exactly on a pixel edge); positions outside the image
+    land in the border, which the develop crops. So the gradient of sample ``k`` is
+    ``grad_in[floor(uv_k)]`` inside the image and ``valid``, else 0: one gather instead of a
+    block, a develop and their traversal (whose develop adjoint alone is a 150,528-wide
+    kernel per view at 224 px). Same values as :func:`_film_adjoint`
+    (``tests/render/test_adjoint.py``). A film with a crop window falls back."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if not (mi.is_rgb and film.rfilter().is_box_filter() and spectrum_type is mi.Color3f):
+        return None
+    size, crop = film.size(), film.crop_size()
+    if tuple(film.crop_offset()) != (0, 0) or tuple(crop) != tuple(size):
+        return None
+    h, w = int(crop[1]), int(crop[0])
+    if tuple(grad_in.shape) != (h, w, 3):
+        return None
+    ix, iy = mi.Int32(dr.floor(uv.x)), mi.Int32(dr.floor(uv.y))
+    inside = valid & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    return dr.gather(mi.Color3f, grad_in.array, mi.UInt32(iy * w + ix), inside)
+
+
+#: Both terms' film adjoints in closed form for box-filtered RGB films (:func:`_box_film_adjoint`,
+#: :func:`_box_silhouette_adjoint`); False: always through the film's own splat and develop.
 BOX_ADJOINT = True
 
 #: Kept silhouette samples are shaded in the order of the 8 x 8 pixel tile they land in (None:
@@ -267,7 +295,9 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
             block.put(pos=uv, wavelengths=wavelengths, value=x, weight=0, alpha=1, active=valid)
             return block
 
-        w = _film_adjoint(film, splat_sil, grad_in, dr.width(uv), type(value))
+        w = _box_silhouette_adjoint(film, grad_in, uv, valid, type(value)) if BOX_ADJOINT else None
+        if w is None:
+            w = _film_adjoint(film, splat_sil, grad_in, dr.width(uv), type(value))
         dr.set_grad(value, dr.select(active, w, 0))
         dr.enqueue(dr.ADMode.Backward, value)
         dr.traverse(dr.ADMode.Backward)

@@ -289,3 +289,55 @@ def test_box_film_adjoint_declines_other_filters():
     assert _box_film_adjoint(film, mi.TensorXf(np.zeros((8, 8, 3), np.float32)), 4, mi.Color3f) is None
     box = mi.load_dict({"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}})
     assert _box_film_adjoint(box, mi.TensorXf(np.zeros((4, 8, 3), np.float32)), 4, mi.Color3f) is None  # wrong shape
+
+
+@pytest.mark.parametrize("sample_border", [True, False])
+def test_box_silhouette_adjoint_equals_the_films_own(sample_border):
+    """The primary-silhouette term's film adjoint in closed form (box filter: the whole weight on
+    pixel floor(uv), nothing outside the image) gives the same values as splatting through the
+    film and developing it: random positions in and around the image, positions exactly on
+    pixel edges and corners, and masked samples."""
+    import mitsuba as mi
+
+    from mi_lego.render.adjoint import _box_silhouette_adjoint, _film_adjoint
+
+    w, h = 24, 16
+    film = mi.load_dict({"type": "hdrfilm", "width": w, "height": h, "sample_border": sample_border,
+                         "rfilter": {"type": "box"}})
+    rng = np.random.default_rng(3)
+    edges = np.array([0.0, 1.0, 5.0, 5.5, 15.0, 16.0, 23.0, 24.0, 1e-7, -1e-7, 11.999999, 12.000001], np.float32)
+    ex, ey = (a.ravel() for a in np.meshgrid(edges, edges))
+    ux = np.concatenate([rng.uniform(-2, w + 2, 3000).astype(np.float32), ex])
+    uy = np.concatenate([rng.uniform(-2, h + 2, 3000).astype(np.float32), ey])
+    n = len(ux)
+    uv = mi.Point2f(mi.Float(ux), mi.Float(uy))
+    valid = mi.Bool(rng.uniform(size=n) < 0.8)
+    g = mi.TensorXf(rng.normal(size=(h, w, 3)).astype(np.float32))
+
+    def splat(x):
+        film.prepare([])
+        block = film.create_block(normalize=True)
+        block.put(pos=uv, wavelengths=[], value=x, weight=0, alpha=1, active=valid)
+        return block
+
+    want = np.array(_film_adjoint(film, splat, g, n, mi.Color3f))
+    got = np.array(_box_silhouette_adjoint(film, g, uv, valid, mi.Color3f))
+    assert got.shape == want.shape == (3, n)
+    assert np.count_nonzero(want) > 1000
+    np.testing.assert_array_equal(got, want)
+
+
+def test_box_silhouette_adjoint_declines_what_it_does_not_cover():
+    import mitsuba as mi
+
+    from mi_lego.render.adjoint import _box_silhouette_adjoint
+
+    uv, valid = mi.Point2f(1.5, 2.5), mi.Bool(True)
+    g = mi.TensorXf(np.zeros((8, 8, 3), np.float32))
+    gauss = mi.load_dict({"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "gaussian"}})
+    assert _box_silhouette_adjoint(gauss, g, uv, valid, mi.Color3f) is None
+    crop = mi.load_dict({"type": "hdrfilm", "width": 16, "height": 16, "crop_width": 8, "crop_height": 8,
+                         "crop_offset_x": 4, "crop_offset_y": 4, "rfilter": {"type": "box"}})
+    assert _box_silhouette_adjoint(crop, g, uv, valid, mi.Color3f) is None  # a crop window
+    box = mi.load_dict({"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}})
+    assert _box_silhouette_adjoint(box, mi.TensorXf(np.zeros((4, 8, 3), np.float32)), uv, valid, mi.Color3f) is None
