@@ -11,6 +11,9 @@ settings: 224 px, spp 4, sppc 4, sppp 1, jitter on, a new seed and a moved face 
 iteration):
 - ``fused``: the Renderer as shipped (backward through render_backward_fused, BSDF rays as
   occlusion tests and the rig's one BSDF and emitters called directly: mi_lego.render.escape);
+- ``fused, view after view``: the same with each view's primary silhouette sampled just before
+  its adjoint (``Renderer.prepare_first = False``; the default until 24 December), to show what
+  sampling every view's silhouette first buys (its compactions wait for the queued kernels);
 - ``fused, mesh virtual call``: the same with the face mesh's surface interactions computed
   through Mitsuba's virtual call over the scene's shapes (the default until 24 December), to
   show what calling the mesh directly buys;
@@ -101,7 +104,8 @@ def _renderer(region, rig, res, spp, sppc, sppp, fused=True, compact=True, escap
 
 
 def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compact: bool = True,
-                   escape: bool = True, sort_tile: int | None = 8, direct: bool = True, direct_shape: bool = True):
+                   escape: bool = True, sort_tile: int | None = 8, direct: bool = True, direct_shape: bool = True,
+                   prepare_first: bool = True):
     """(verts (1, V, 3), call(v, it) -> images, description) through mi_lego's Renderer; the
     call sets ``mi_lego.render.adjoint.SORT_TILE`` (read by the backward that follows it)."""
     from mi_lego.render import adjoint
@@ -116,7 +120,9 @@ def optimized_path(region, rig, res, spp, sppc, sppp, fused: bool = True, compac
     if fused:
         parts.append(("visible silhouette samples in tile order" if sort_tile else
                       "visible silhouette samples in sampling order") if compact else "every silhouette sample shaded")
-    default = fused and compact and escape and sort_tile == 8 and direct and direct_shape
+        r.prepare_first = prepare_first
+        parts.append("every view's silhouette sampled first" if prepare_first else "view after view")
+    default = fused and compact and escape and sort_tile == 8 and direct and direct_shape and prepare_first
     what = "Renderer, " + ", ".join(parts) + (" (the default)" if default else "")
 
     def call(v, it):
@@ -465,7 +471,7 @@ def study(rig: str, res: int, reps: int = 3) -> list[dict]:
 
 
 PHASES = (("render", "forward renders (mi.render: tracing + kernels)"),
-          ("backward", "backward (render_backward_fused: tracing + kernels)"),
+          ("backward", "backward (prepare_backward for every view, then finish_backward: tracing + kernels)"),
           ("bvh", "positions + acceleration-structure rebuild (params.update)"),
           ("normals", "vertex normals (gather kernels)"), ("cameras", "camera / light transforms"),
           ("plan", "camera placement (numpy)"), ("interop", "torch <-> Dr.Jit (DLPack)"))
@@ -674,6 +680,7 @@ def main() -> int:
         data["bench"] = []
         for region in a.regions.split(","):
             paths = {"fused": optimized_path(region, *settings, fused=True),
+                     "fused, view after view": optimized_path(region, *settings, fused=True, prepare_first=False),
                      "fused, mesh virtual call": optimized_path(region, *settings, fused=True, direct_shape=False),
                      "fused, virtual calls": optimized_path(region, *settings, fused=True, direct=False),
                      "fused, sampling order": optimized_path(region, *settings, fused=True, sort_tile=None),

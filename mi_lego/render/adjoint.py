@@ -180,6 +180,7 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     it.p = ss.p
     ds, _ = sensor.sample_direction(it, mi.Point2f(0), valid)
     keep = valid & (ds.pdf != 0)
+    order = None  # kept samples -> their index in ``ss`` (None: the same positions)
     if SORT_TILE:
         dr.eval(ss, keep, ds.uv)  # one kernel: the sampling and the frustum test
         idx = dr.compress(keep)
@@ -190,17 +191,32 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
             # made from numpy memory would specialise kernels on its alignment)
             key = _tile_key(dr.gather(mi.Point2f, ds.uv, idx), sensor.film().crop_size(), SORT_TILE)
             idx = dr.gather(mi.UInt32, idx, dr.argsort(key))
-        idx, keep, _ = _dense(idx)
-        ss = dr.gather(mi.SilhouetteSample3f, ss, idx)
-    ss_inv = mi.SilhouetteSample3f(ss)
-    ss_inv.d = -ss_inv.d
-    ray = ss_inv.spawn_ray()
+        order, keep, n = _dense(idx)
+        # only what spawn_ray reads (p, n, d, offset), so that the visibility kernel neither
+        # gathers nor writes the other fields; the kept samples are gathered once, below
+        vis = dr.zeros(mi.SilhouetteSample3f, n)
+        vis.p = dr.gather(mi.Point3f, ss.p, order)
+        vis.n = dr.gather(mi.Normal3f, ss.n, order)
+        vis.d = -dr.gather(mi.Vector3f, ss.d, order)
+        vis.offset = dr.gather(mi.Float, ss.offset, order)
+        # sorted by pixel tile and all aimed at the camera: coherent rays (Embree's hint)
+        coherent = mi.Bool(True)
+    else:
+        vis = mi.SilhouetteSample3f(ss)
+        vis.d = -vis.d
+        coherent = mi.Bool(False)
+    ray = vis.spawn_ray()
     ray.maxt = dr.norm(sensor_center - ray.o) * (1 - mi.math.ShadowEpsilon)
-    keep &= ~scene.ray_test(ray, keep)
-    dr.eval(ss, keep)  # the visibility test (with the sampling and the frustum test when unsorted)
+    keep &= ~scene.ray_test(ray, coherent, keep)
+    if order is None:
+        dr.eval(ss, keep)  # the sampling, the frustum and the visibility test in one kernel
+    else:
+        dr.eval(keep)  # the visibility test
     idx = dr.compress(keep)
     if dr.width(idx) == 0:
         return None, None, None
+    if order is not None:
+        idx = dr.gather(mi.UInt32, order, idx)
     idx, live, n = _dense(idx)
     ss = dr.gather(mi.SilhouetteSample3f, ss, idx)
     sampler = sensor.sampler().clone()
@@ -210,60 +226,80 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     return ss, sampler, live
 
 
-def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int, spp: int = 0,
-                          compact: bool = True) -> None:
-    """Same effect as ``integrator.render_backward(scene, params, grad_in, sensor, seed, spp)``
-    (gradients accumulated into the scene's AD-enabled parameters); differs only in float
-    summation order (with ``compact=False``; see below). Integrators or films where
-    :func:`fusable` does not hold go through ``render_backward`` itself.
+class BackwardPlan:
+    """What :func:`prepare_backward` leaves for :func:`finish_backward`: one view's sampled (and,
+    with ``compact``, compacted) primary-silhouette samples and its samplers. Holds Dr.Jit arrays
+    of the scene as it was when prepared: finish before the geometry or the camera changes."""
 
-    ``params``: ``mi.traverse(scene)`` (only the fallback reads it); ``grad_in``: mi.TensorXf
-    (H, W, 3), d(loss)/d(image); ``seed``: the gradient pass's sampler seed; ``spp``: 0 to use
-    the integrator's ``sppc`` / ``sppp``.
+    __slots__ = ("integrator", "scene", "sensor", "seed", "spp", "compact", "stock", "sppc",
+                 "silhouette", "ss", "sampler", "valid", "spp_p")
 
-    ``compact``: evaluate the primary-silhouette radiance difference only for the silhouette
-    samples that lie in the view frustum and are visible from the camera (see
-    :func:`_visible_silhouette`). The others contribute exactly zero; they are 60 % of the
-    samples in a whole-face view and 97 % in a close-up, and each costs five rays. The kept
-    samples draw their shading random numbers from a sampler of their own, so the gradient
-    equals Mitsuba's in distribution, not bit for bit; ``compact=False`` reproduces
-    ``render_backward``'s random numbers."""
+    def __init__(self, **kw):
+        for k in self.__slots__:
+            setattr(self, k, kw.get(k))
+
+
+def prepare_backward(integrator, scene, sensor, seed: int, spp: int = 0, compact: bool = True) -> BackwardPlan:
+    """First half of :func:`render_backward_fused`: sample the primary silhouette (and, with
+    ``compact``, keep the visible samples). Its array sizes depend on the data, so it waits for
+    every kernel queued before it (``dr.compress``); doing it for all views before any view's
+    :func:`finish_backward` lets the adjoint kernels, which wait for nothing, run while the next
+    view is traced (``Renderer`` does; ``docs/render.md``). Arguments as for
+    :func:`render_backward_fused`."""
     import drjit as dr
     import mitsuba as mi
 
     integ = integrator
     film = sensor.film()
+    plan = BackwardPlan(integrator=integ, scene=scene, sensor=sensor, seed=seed, spp=spp,
+                        compact=compact, silhouette=False)
     if not fusable(integ) or mi.has_flag(film.flags(), mi.FilmFlags.Alpha) \
             or mi.has_flag(film.flags(), mi.FilmFlags.Special):
-        integ.render_backward(scene, params, grad_in, sensor=sensor, seed=seed, spp=spp)
-        return
+        plan.stock = True
+        return plan
     sampler_spp = sensor.sampler().sample_count()
-    sppc = integ.override_spp(integ.sppc, spp, sampler_spp)
+    plan.sppc = integ.override_spp(integ.sppc, spp, sampler_spp)
     sppp = integ.override_spp(integ.sppp, spp, sampler_spp)
 
     # -- primarily visible silhouettes (PSIntegrator.render_primarily_visible_silhouette) --
     # no silhouette shape with a differentiable parameter (e.g. only the texture needs a gradient):
     # the boundary term is exactly zero, so skip its sampling and its five rays per sample
-    silhouette = sppp > 0 and any(s.parameters_grad_enabled() for s in scene.silhouette_shapes())
-    if silhouette:
-        with dr.suspend_grad():
-            integ.proj_detail.init_primarily_visible_silhouette(scene, sensor)
-        sampler, spp_p = integ.prepare(sensor, 0xffffffff ^ seed, sppp, [])
-        with dr.suspend_grad():
-            sensor_center = sensor.world_transform() @ mi.Point3f(0)
-            ss = integ.proj_detail.sample_primarily_visible_silhouette(
-                scene, sensor_center, sampler.next_2d(), True)
-            valid = ss.is_valid() & (ss.pdf > 0)
-            if compact:
-                ss, sampler, live = _visible_silhouette(scene, sensor, sensor_center, ss, valid,
-                                                        0x9E3779B9 ^ seed)
-                silhouette = ss is not None  # none in view: the term is zero
-                if silhouette:
-                    valid = live & ss.is_valid() & (ss.pdf > 0)
-    if silhouette:
+    if not (sppp > 0 and any(s.parameters_grad_enabled() for s in scene.silhouette_shapes())):
+        return plan
+    with dr.suspend_grad():
+        integ.proj_detail.init_primarily_visible_silhouette(scene, sensor)
+    sampler, plan.spp_p = integ.prepare(sensor, 0xffffffff ^ seed, sppp, [])
+    with dr.suspend_grad():
+        sensor_center = sensor.world_transform() @ mi.Point3f(0)
+        ss = integ.proj_detail.sample_primarily_visible_silhouette(
+            scene, sensor_center, sampler.next_2d(), True)
+        valid = ss.is_valid() & (ss.pdf > 0)
+        if compact:
+            ss, sampler, live = _visible_silhouette(scene, sensor, sensor_center, ss, valid,
+                                                    0x9E3779B9 ^ seed)
+            if ss is None:  # none in view: the term is zero
+                return plan
+            valid = live & ss.is_valid() & (ss.pdf > 0)
+    plan.silhouette, plan.ss, plan.sampler, plan.valid = True, ss, sampler, valid
+    return plan
+
+
+def finish_backward(plan: BackwardPlan, params, grad_in) -> None:
+    """Second half of :func:`render_backward_fused`: the primary-silhouette term of the samples
+    ``plan`` holds and the continuous term, their adjoints queued without waiting for them.
+    ``params``, ``grad_in``: as for :func:`render_backward_fused`."""
+    import drjit as dr
+    import mitsuba as mi
+
+    integ, scene, sensor, film = plan.integrator, plan.scene, plan.sensor, plan.sensor.film()
+    if plan.stock:
+        integ.render_backward(scene, params, grad_in, sensor=sensor, seed=plan.seed, spp=plan.spp)
+        return
+    if plan.silhouette:
+        ss, sampler, valid, spp_p = plan.ss, plan.sampler, plan.valid, plan.spp_p
         with dr.suspend_grad():
             J = integ.proj_detail.sensor_jacobian(sensor, ss)
-            if compact:
+            if plan.compact:
                 # eval_primary_silhouette_radiance_difference without its visibility and
                 # frustum tests, which _visible_silhouette already applied
                 wavelengths, w_wl = sensor.sample_wavelengths(
@@ -303,9 +339,10 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
         dr.traverse(dr.ADMode.Backward)
 
     # -- continuous derivative (PSIntegrator.render_ad, non-RB branch) --
+    sppc = plan.sppc
     if sppc > 0:
         with dr.suspend_grad():
-            sampler, _ = integ.prepare(sensor, seed, sppc, [])
+            sampler, _ = integ.prepare(sensor, plan.seed, sppc, [])
             ray, weight, pos = integ.sample_rays(scene, sensor, sampler)
             L, _, _, _ = integ.sample(mode=dr.ADMode.Backward, scene=scene, sampler=sampler,
                                             ray=ray, depth=0, δL=None, state_in=None,
@@ -328,3 +365,27 @@ def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int,
         dr.enqueue(dr.ADMode.Backward, value)
         dr.traverse(dr.ADMode.Backward)
     dr.eval()
+
+
+def render_backward_fused(integrator, scene, params, grad_in, sensor, seed: int, spp: int = 0,
+                          compact: bool = True) -> None:
+    """Same effect as ``integrator.render_backward(scene, params, grad_in, sensor, seed, spp)``
+    (gradients accumulated into the scene's AD-enabled parameters); differs only in float
+    summation order (with ``compact=False``; see below). Integrators or films where
+    :func:`fusable` does not hold go through ``render_backward`` itself.
+
+    ``params``: ``mi.traverse(scene)`` (only the fallback reads it); ``grad_in``: mi.TensorXf
+    (H, W, 3), d(loss)/d(image); ``seed``: the gradient pass's sampler seed; ``spp``: 0 to use
+    the integrator's ``sppc`` / ``sppp``.
+
+    ``compact``: evaluate the primary-silhouette radiance difference only for the silhouette
+    samples that lie in the view frustum and are visible from the camera (see
+    :func:`_visible_silhouette`). The others contribute exactly zero; they are 60 % of the
+    samples in a whole-face view and 97 % in a close-up, and each costs five rays. The kept
+    samples draw their shading random numbers from a sampler of their own, so the gradient
+    equals Mitsuba's in distribution, not bit for bit; ``compact=False`` reproduces
+    ``render_backward``'s random numbers.
+
+    The same as :func:`prepare_backward` followed by :func:`finish_backward`; for several views,
+    prepare all of them first."""
+    finish_backward(prepare_backward(integrator, scene, sensor, seed, spp, compact), params, grad_in)

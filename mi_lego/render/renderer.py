@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..mesh import MeshError
-from .adjoint import render_backward_fused
+from .adjoint import finish_backward, prepare_backward
 from .aov import aov_integrator
 from .backend import DEFAULT_VARIANT, owned, use_variant
 from .errors import RenderError
@@ -141,6 +141,11 @@ class Renderer:
         #: (same gradient in distribution, a quarter less silhouette kernel time at 224 px;
         #: False: Mitsuba's random numbers, for exact comparisons with ``render_backward``).
         self.compact_silhouette = True
+        #: Fused backward only: sample every view's primary silhouette before any view's adjoint
+        #: is queued (:func:`~mi_lego.render.adjoint.prepare_backward`: its compactions wait for
+        #: the queued kernels); False: each view prepared just before its adjoint (the order until
+        #: 24 December, same gradients, kept for scripts/bench_render.py).
+        self.prepare_first = True
         #: None, or a dict that accumulates wall seconds per phase (``"bvh"``, ``"normals"``,
         #: ``"cameras"``, ``"plan"``, ``"render"``, ``"backward"``, ``"interop"``); each phase
         #: ends with ``dr.sync_thread()`` so that its kernels count for it (slower: for profiles).
@@ -376,13 +381,14 @@ class Renderer:
                     self._write_mesh(v)
                 self._write_cameras(st)
                 self.params.update()
-                for s, sensor in zip(st.seeds, self.sensors):
-                    with self._phase("render"):
-                        img = mi.render(self.scene, sensor=sensor, integrator=self.integrator,
-                                        seed=s, spp=0)
-                    with self._phase("interop"):
-                        # DLPack view of Dr.Jit's buffer (no copy); torch.stack below copies once
-                        imgs.append(img.torch()[..., :3])
+                with self._phase("render"):
+                    # all views queued before any is read: reading one (DLPack) waits for its
+                    # kernel, and the next view is traced while the previous one runs
+                    views = [mi.render(self.scene, sensor=sensor, integrator=self.integrator, seed=s, spp=0)
+                             for s, sensor in zip(st.seeds, self.sensors)]
+                with self._phase("interop"):
+                    # DLPack views of Dr.Jit's buffers (no copy); torch.stack below copies once
+                    imgs += [img.torch()[..., :3] for img in views]
         with self._phase("interop"):
             return torch.stack(imgs).reshape(len(states), self.n_views, self.res, self.res, 3)
 
@@ -423,20 +429,29 @@ class Renderer:
                 n_leaf = self._write_normals(v, leaf=True)
             self._write_cameras(st)
             self.params.update()
+            seeds_grad = {i: int(mi.sample_tea_32(st.seeds[i], 1)[0]) for i in live}
+            plans = {}
+            if self.fused_backward and self.prepare_first:
+                # Every view's silhouette sampling first: its sizes depend on the data, so each
+                # waits for all queued kernels; after it the views' adjoints queue without waiting,
+                # each traced while the previous one runs (docs/render.md, "Backward order").
+                with self._phase("backward"):
+                    plans = {i: prepare_backward(self.integrator, self.scene, self.sensors[i], seeds_grad[i],
+                                                 compact=self.compact_silhouette) for i in live}
             for i in live:
                 with self._phase("interop"):
                     g = grad[b, i]
                     if self.integrator_channels() > 3:
                         g = torch.cat([g, g.new_zeros(g.shape[:2] + (self.integrator_channels() - 3,))], -1)
                     g = mi.TensorXf(g.contiguous())  # DLPack, no numpy round trip
-                seed_grad = int(mi.sample_tea_32(st.seeds[i], 1)[0])
                 with self._phase("backward"):
                     if self.fused_backward:
-                        render_backward_fused(self.integrator, self.scene, self.params, g,
-                                              self.sensors[i], seed_grad, compact=self.compact_silhouette)
+                        plan = plans.pop(i, None) or prepare_backward(
+                            self.integrator, self.scene, self.sensors[i], seeds_grad[i], compact=self.compact_silhouette)
+                        finish_backward(plan, self.params, g)
                     else:
                         self.integrator.render_backward(self.scene, self.params, g,
-                                                        sensor=self.sensors[i], seed=seed_grad, spp=0)
+                                                        sensor=self.sensors[i], seed=seeds_grad[i], spp=0)
             if n_leaf is not None:
                 with self._phase("normals"):
                     self._normals_backward(v, n_leaf)

@@ -128,6 +128,37 @@ def test_renderer_paths_agree(narrow_face):
     assert (grads[0] - grads[1]).abs().max() <= 1e-4 * scale
 
 
+def test_renderer_prepares_every_view_first_with_the_same_gradient(narrow_face):
+    """The Renderer samples every view's silhouette (prepare_backward) before it queues any
+    view's adjoint (finish_backward); its gradient equals render_backward_fused called one view
+    at a time with the same seeds, compacted silhouette included (float reordering only)."""
+    import mitsuba as mi
+
+    m = narrow_face
+    r = Renderer(SCENES / "lego_hierarchical.xml", m.faces, res=24, spp=2, groups=m.vertex_groups)
+    assert r.compact_silhouette
+    w = torch.linspace(0.2, 1, r.n_views)
+    v = m.neutral[None].clone().requires_grad_(True)
+    img = r(v, seed=5, jitter_seed=5)
+    (img * w[None, :, None, None, None]).sum().backward()
+    st = r.plan(m.neutral[None], seed=5, jitter_seed=5)[0]
+    want = np.zeros((r.n_verts, 3))
+    for i in range(r.n_views):
+        vd = mi.Float(st.verts.reshape(-1))
+        dr.enable_grad(vd)
+        r._write_mesh(vd)  # normals attached: a fresh graph for each view
+        r._write_cameras(st)
+        r.params.update()
+        g = mi.TensorXf(np.full((r.res, r.res, 3), float(w[i]), np.float32))
+        render_backward_fused(r.integrator, r.scene, r.params, g, r.sensors[i],
+                              int(mi.sample_tea_32(st.seeds[i], 1)[0]))
+        want += np.array(dr.grad(vd)).reshape(-1, 3)
+        dr.disable_grad(vd)
+    got = v.grad[0].numpy()
+    assert np.abs(want).max() > 0
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())
+
+
 def test_untested_mitsuba_version_falls_back(face_renderer, monkeypatch):
     """On a Mitsuba version this module was not checked against, the fused path is off (one
     warning) and the stock render_backward runs."""
