@@ -434,7 +434,7 @@ class Renderer:
             if self.fused_backward and self.prepare_first:
                 # Every view's silhouette sampling first: its sizes depend on the data, so each
                 # waits for all queued kernels; after it the views' adjoints queue without waiting,
-                # each traced while the previous one runs (docs/render.md, "Backward order").
+                # each traced while the previous one runs (docs/render.md, "Renderer").
                 with self._phase("backward"):
                     plans = {i: prepare_backward(self.integrator, self.scene, self.sensors[i], seeds_grad[i],
                                                  compact=self.compact_silhouette) for i in live}
