@@ -22,6 +22,8 @@ numbers of their own (same distribution).
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
+from typing import Any
 
 #: Mitsuba versions whose ``PSIntegrator.render_ad`` this module mirrors (checked by
 #: tests/render/test_adjoint.py against ``render_backward``); others use ``render_backward``.
@@ -226,17 +228,25 @@ def _visible_silhouette(scene, sensor, sensor_center, ss, valid, seed: int):
     return ss, sampler, live
 
 
+@dataclass(slots=True)
 class BackwardPlan:
     """What :func:`prepare_backward` leaves for :func:`finish_backward`: one view's sampled (and,
     with ``compact``, compacted) primary-silhouette samples and its samplers. Holds Dr.Jit arrays
     of the scene as it was when prepared: finish before the geometry or the camera changes."""
 
-    __slots__ = ("integrator", "scene", "sensor", "seed", "spp", "compact", "stock", "sppc",
-                 "silhouette", "ss", "sampler", "valid", "spp_p")
-
-    def __init__(self, **kw):
-        for k in self.__slots__:
-            setattr(self, k, kw.get(k))
+    integrator: Any
+    scene: Any
+    sensor: Any
+    seed: int
+    spp: int
+    compact: bool
+    stock: bool = False  #: not fusable: finish_backward calls the integrator's render_backward
+    sppc: int = 0
+    silhouette: bool = False  #: a primary-silhouette term with samples in view
+    ss: Any = None  #: mi.SilhouetteSample3f, the (kept) samples
+    sampler: Any = None
+    valid: Any = None  #: mi.Bool, the samples' mask
+    spp_p: int = 0
 
 
 def prepare_backward(integrator, scene, sensor, seed: int, spp: int = 0, compact: bool = True) -> BackwardPlan:
@@ -251,8 +261,7 @@ def prepare_backward(integrator, scene, sensor, seed: int, spp: int = 0, compact
 
     integ = integrator
     film = sensor.film()
-    plan = BackwardPlan(integrator=integ, scene=scene, sensor=sensor, seed=seed, spp=spp,
-                        compact=compact, silhouette=False)
+    plan = BackwardPlan(integrator=integ, scene=scene, sensor=sensor, seed=seed, spp=spp, compact=compact)
     if not fusable(integ) or mi.has_flag(film.flags(), mi.FilmFlags.Alpha) \
             or mi.has_flag(film.flags(), mi.FilmFlags.Special):
         plan.stock = True
