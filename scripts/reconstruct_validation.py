@@ -229,8 +229,8 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", help="output stem (default results/reconstruct_validation; "
                                   "results/reconstruct_validation_plain with --no-light-first)")
-    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 180; 60 with --no-light-first)")
-    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 120 / 40)")
+    ap.add_argument("--iters", type=int, help="photometric iterations, one photo (default 360; 60 with --no-light-first)")
+    ap.add_argument("--iters-multi", type=int, help="photometric iterations, three photos (default: two thirds of --iters, 240 / 40)")
     ap.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                     help="the light-first schedule (photometric.LIGHT_FIRST; reconstruct's default); "
                          "--no-light-first: the one-stage schedule")

@@ -15,7 +15,7 @@ def register(sub) -> None:
     p.add_argument("--min-eye-px", type=float, default=MIN_EYE_PX,
                    help="refuse faces with fewer pixels between the eye centres")
     p.add_argument("--res", type=int, help="render / crop size of the photometric fit (pixels; default 160, 256 with --smooth-fit)")
-    p.add_argument("--iters", type=int, help="photometric iterations (default 180 for one photo, 120 for several; 60 with --no-light-first)")
+    p.add_argument("--iters", type=int, help="photometric iterations (default 360 for one photo, 240 for several; 60 with --no-light-first)")
     p.add_argument("--light-first", action=argparse.BooleanOptionalAction, default=True,
                    help="fit the light against a smooth albedo first; --no-light-first: the earlier one-stage "
                         "schedule (1.5x faster, worse light, shape and landmarks; docs/reconstruct.md)")

@@ -61,8 +61,10 @@ LANDMARK_WEIGHT = 0.05
 #: Photometric iterations when none are given: the one-stage schedule, the light-first one (a third
 #: of them warm up) for one photo and for several (two thirds: the 5-minute budget of three photos).
 #: 90 / 60 until 23 December; 180 / 120 lowered the held-out landmark, vertex and scale-free relit
-#: errors at 2x the fit's time (docs/reconstruct.md, "Longer fits").
-DEFAULT_ITERS, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI = 60, 180, 120
+#: errors at 2x the fit's time (docs/reconstruct.md, "Longer fits"); 360 / 240 since 24 December
+#: (tuning faces: landmarks 2.25 -> 1.86 % of the eye distance, vertex 0.377 -> 0.350 %, relit
+#: after one gain 29.3 -> 29.4 dB but raw 27.2 -> 26.4 dB; docs/reconstruct.md, "360 iterations").
+DEFAULT_ITERS, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI = 60, 360, 240
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:

@@ -69,8 +69,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     is photographed from several sides); by default each photo has its own of both.
     ``light_first``: the light-first schedule (:data:`.photometric.LIGHT_FIRST`, the default since
     22 December; ``refine_kw`` still overrides it); False: the one-stage schedule. ``iters``:
-    photometric iterations (default :data:`.photometric.LIGHT_FIRST_ITERS`, 180, for one photo and
-    ``LIGHT_FIRST_ITERS_MULTI``, 120, for several; 60 without ``light_first``). ``smooth_fit``: add
+    photometric iterations (default :data:`.photometric.LIGHT_FIRST_ITERS`, 360, for one photo and
+    ``LIGHT_FIRST_ITERS_MULTI``, 240, for several; 60 without ``light_first``). ``smooth_fit``: add
     :data:`.photometric.SMOOTH_FIT` (gauge, smoother albedo during the fit, albedo polish; 256 px unless
     ``res`` is given); opt-in, measured in docs/reconstruct.md. ``res``: None for :data:`DEFAULT_RES`.
     ``freeze_gaze``: hold the gaze shapes at 0 in both fits (neither the landmarks nor the masked
