@@ -20,6 +20,8 @@ Each case is reconstructed by the same pipeline as the CLI (dlib landmarks inclu
   on the face mask, fitted mesh (rigidly aligned) + fitted albedo vs truth mesh + truth albedo;
 - landmark reprojection: the fitted model's 68 landmark vertices through the fitted camera vs
   the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's;
+  also split into the jaw contour and the inner 51 points, and into five groups
+  (:data:`LANDMARK_GROUPS`), each next to dlib's own error in that group;
 - eyes and mouth (photos with the interior): photo PSNR inside the true eye and inner-mouth
   outlines, the avatar (head + interior) against the head alone (:func:`eyes_mouth_scores`).
 
@@ -28,7 +30,7 @@ per photo) and with ``--same-camera --same-expression``, which is how they were 
 one held expression); the 3-view target is judged on the second.
 
 Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_validation.py`
-(about 15 minutes on 2 cores; `--no-light-first` for the one-stage schedule, which writes
+(about 10 minutes on 2 cores; `--no-light-first` for the one-stage schedule, which writes
 results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
 reuse the rendered photos between runs).
@@ -62,6 +64,8 @@ from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
 
 NARROW = 6706
+#: iBUG 300-W landmark groups (index ranges) for the per-group reprojection error
+LANDMARK_GROUPS = {"contour": (0, 17), "brows": (17, 27), "nose": (27, 36), "eyes": (36, 48), "mouth": (48, 68)}
 TARGETS = {"vertex_pct_1view": 1.0, "vertex_pct_3views": 0.7, "relit_psnr_db": 30.0, "landmark_pct_eye": 2.0}
 #: Photo size (px), horizontal field of view (deg) and head distance (normalised units): at +-25 deg
 #: yaw the eyes are about 95 px apart, comfortably above the pipeline's 80 px limit.
@@ -323,6 +327,8 @@ def main() -> int:
         row["albedo_de2000_gain"] = float(ciede(np.clip(alb_fit * g, 0, 1), alb)[tmask].mean())
         row["albedo_gain"] = g
         lm_pct, lm_dlib, lm_contour, lm_inner = [], [], [], []
+        lm_groups = {g: [] for g in LANDMARK_GROUPS}
+        dlib_groups = {g: [] for g in LANDMARK_GROUPS}
         for j, (tr, cam) in enumerate(zip(truths, rec["cameras"])):
             with torch.no_grad():
                 vj = model(ident[None], exf[j:j + 1])[0]
@@ -334,10 +340,17 @@ def main() -> int:
             lm_pct.append(float(100 * np.sqrt(e2.mean()) / e_true))
             lm_contour.append(float(100 * np.sqrt(e2[:17].mean()) / e_true))
             lm_inner.append(float(100 * np.sqrt(e2[17:].mean()) / e_true))
+            for g, (a, b) in LANDMARK_GROUPS.items():
+                lm_groups[g].append(float(100 * np.sqrt(e2[a:b].mean()) / e_true))
             dl = np.asarray(rec["detections"][j]["landmarks"])
+            d2 = ((dl - tr.landmarks) ** 2).sum(1)
+            for g, (a, b) in LANDMARK_GROUPS.items():
+                dlib_groups[g].append(float(100 * np.sqrt(d2[a:b].mean()) / e_true))
             lm_dlib.append(float(100 * np.sqrt(((dl - tr.landmarks) ** 2).sum(1).mean()) / e_true))
         row["landmark_pct_eye"] = float(np.mean(lm_pct))
         row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_contour)), float(np.mean(lm_inner))
+        row["landmark_pct_eye_groups"] = {g: float(np.mean(v)) for g, v in lm_groups.items()}
+        row["dlib_vs_truth_pct_eye_groups"] = {g: float(np.mean(v)) for g, v in dlib_groups.items()}
         row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
         row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
         # the fitted light against the photo's (camera space; photo 1): direction error and intensities
@@ -459,6 +472,21 @@ def markdown(rec) -> str:
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
                      f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
                      f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
+    if any("landmark_pct_eye_groups" in r for r in rec["cases"]):
+        names = list(LANDMARK_GROUPS)
+        L += ["", "Landmark reprojection by group (RMS over the group's points, % of the true eye distance; photo "
+              "mean): the fit's, and in brackets dlib's own points against the truth (what the fit starts from).",
+              "", "| case | " + " | ".join(f"{n} {LANDMARK_GROUPS[n][0]}-{LANDMARK_GROUPS[n][1] - 1}" for n in names)
+              + " |", "|---" * (len(names) + 1) + "|"]
+        for r in rec["cases"]:
+            if "landmark_pct_eye_groups" in r:
+                L.append(f"| {r['case']} | " + " | ".join(
+                    f"{r['landmark_pct_eye_groups'][n]:.2f} ({r['dlib_vs_truth_pct_eye_groups'][n]:.1f})" for n in names)
+                    + " |")
+        ok = [r for r in rec["cases"] if "landmark_pct_eye_groups" in r]
+        L.append("| **mean** | " + " | ".join(
+            f"**{np.mean([r['landmark_pct_eye_groups'][n] for r in ok]):.2f}** "
+            f"({np.mean([r['dlib_vs_truth_pct_eye_groups'][n] for r in ok]):.1f})" for n in names) + " |")
     if any("eyes_mouth_psnr_db" in r for r in rec["cases"]):
         L += ["", "The eyes and mouth interior (reconstruct's step 5, coloured from the photo): photo PSNR (sRGB) "
               "inside the true eye and inner-mouth outlines of photo 1, the avatar as written against the head "
