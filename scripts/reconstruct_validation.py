@@ -483,10 +483,10 @@ def markdown(rec) -> str:
                 L.append(f"| {r['case']} | " + " | ".join(
                     f"{r['landmark_pct_eye_groups'][n]:.2f} ({r['dlib_vs_truth_pct_eye_groups'][n]:.1f})" for n in names)
                     + " |")
-        ok = [r for r in rec["cases"] if "landmark_pct_eye_groups" in r]
+        grouped = [r for r in rec["cases"] if "landmark_pct_eye_groups" in r]
         L.append("| **mean** | " + " | ".join(
-            f"**{np.mean([r['landmark_pct_eye_groups'][n] for r in ok]):.2f}** "
-            f"({np.mean([r['dlib_vs_truth_pct_eye_groups'][n] for r in ok]):.1f})" for n in names) + " |")
+            f"**{np.mean([r['landmark_pct_eye_groups'][n] for r in grouped]):.2f}** "
+            f"({np.mean([r['dlib_vs_truth_pct_eye_groups'][n] for r in grouped]):.1f})" for n in names) + " |")
     if any("eyes_mouth_psnr_db" in r for r in rec["cases"]):
         L += ["", "The eyes and mouth interior (reconstruct's step 5, coloured from the photo): photo PSNR (sRGB) "
               "inside the true eye and inner-mouth outlines of photo 1, the avatar as written against the head "
