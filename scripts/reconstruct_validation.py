@@ -326,9 +326,9 @@ def main() -> int:
         row["albedo_de2000"] = float(de.mean())
         row["albedo_de2000_gain"] = float(ciede(np.clip(alb_fit * g, 0, 1), alb)[tmask].mean())
         row["albedo_gain"] = g
-        lm_pct, lm_dlib, lm_contour, lm_inner = [], [], [], []
-        lm_groups = {g: [] for g in LANDMARK_GROUPS}
-        dlib_groups = {g: [] for g in LANDMARK_GROUPS}
+        lm_pct, lm_dlib, lm_inner = [], [], []
+        lm_groups = {name: [] for name in LANDMARK_GROUPS}
+        dlib_groups = {name: [] for name in LANDMARK_GROUPS}
         for j, (tr, cam) in enumerate(zip(truths, rec["cameras"])):
             with torch.no_grad():
                 vj = model(ident[None], exf[j:j + 1])[0]
@@ -338,19 +338,18 @@ def main() -> int:
             e_true = eye_distance(tr.landmarks)
             e2 = ((uv - tr.landmarks) ** 2).sum(1)
             lm_pct.append(float(100 * np.sqrt(e2.mean()) / e_true))
-            lm_contour.append(float(100 * np.sqrt(e2[:17].mean()) / e_true))
             lm_inner.append(float(100 * np.sqrt(e2[17:].mean()) / e_true))
-            for g, (a, b) in LANDMARK_GROUPS.items():
-                lm_groups[g].append(float(100 * np.sqrt(e2[a:b].mean()) / e_true))
+            for name, (a, b) in LANDMARK_GROUPS.items():
+                lm_groups[name].append(float(100 * np.sqrt(e2[a:b].mean()) / e_true))
             dl = np.asarray(rec["detections"][j]["landmarks"])
             d2 = ((dl - tr.landmarks) ** 2).sum(1)
-            for g, (a, b) in LANDMARK_GROUPS.items():
-                dlib_groups[g].append(float(100 * np.sqrt(d2[a:b].mean()) / e_true))
+            for name, (a, b) in LANDMARK_GROUPS.items():
+                dlib_groups[name].append(float(100 * np.sqrt(d2[a:b].mean()) / e_true))
             lm_dlib.append(float(100 * np.sqrt(((dl - tr.landmarks) ** 2).sum(1).mean()) / e_true))
         row["landmark_pct_eye"] = float(np.mean(lm_pct))
-        row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_contour)), float(np.mean(lm_inner))
-        row["landmark_pct_eye_groups"] = {g: float(np.mean(v)) for g, v in lm_groups.items()}
-        row["dlib_vs_truth_pct_eye_groups"] = {g: float(np.mean(v)) for g, v in dlib_groups.items()}
+        row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_groups["contour"])), float(np.mean(lm_inner))
+        row["landmark_pct_eye_groups"] = {name: float(np.mean(v)) for name, v in lm_groups.items()}
+        row["dlib_vs_truth_pct_eye_groups"] = {name: float(np.mean(v)) for name, v in dlib_groups.items()}
         row["dlib_vs_truth_pct_eye"] = float(np.mean(lm_dlib))
         row["focal_fit_px"], row["focal_true_px"] = rec["cameras"][0]["focal_px"], truths[0].f
         # the fitted light against the photo's (camera space; photo 1): direction error and intensities
