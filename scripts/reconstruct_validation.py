@@ -339,13 +339,12 @@ def main() -> int:
             e2 = ((uv - tr.landmarks) ** 2).sum(1)
             lm_pct.append(float(100 * np.sqrt(e2.mean()) / e_true))
             lm_inner.append(float(100 * np.sqrt(e2[17:].mean()) / e_true))
-            for name, (a, b) in LANDMARK_GROUPS.items():
-                lm_groups[name].append(float(100 * np.sqrt(e2[a:b].mean()) / e_true))
             dl = np.asarray(rec["detections"][j]["landmarks"])
             d2 = ((dl - tr.landmarks) ** 2).sum(1)
             for name, (a, b) in LANDMARK_GROUPS.items():
+                lm_groups[name].append(float(100 * np.sqrt(e2[a:b].mean()) / e_true))
                 dlib_groups[name].append(float(100 * np.sqrt(d2[a:b].mean()) / e_true))
-            lm_dlib.append(float(100 * np.sqrt(((dl - tr.landmarks) ** 2).sum(1).mean()) / e_true))
+            lm_dlib.append(float(100 * np.sqrt(d2.mean()) / e_true))
         row["landmark_pct_eye"] = float(np.mean(lm_pct))
         row["landmark_pct_eye_contour"], row["landmark_pct_eye_inner"] = float(np.mean(lm_groups["contour"])), float(np.mean(lm_inner))
         row["landmark_pct_eye_groups"] = {name: float(np.mean(v)) for name, v in lm_groups.items()}
@@ -471,18 +470,17 @@ def markdown(rec) -> str:
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
                      f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
                      f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
-    if any("landmark_pct_eye_groups" in r for r in rec["cases"]):
+    grouped = [r for r in rec["cases"] if "landmark_pct_eye_groups" in r]
+    if grouped:
         names = list(LANDMARK_GROUPS)
         L += ["", "Landmark reprojection by group (RMS over the group's points, % of the true eye distance; photo "
               "mean): the fit's, and in brackets dlib's own points against the truth (what the fit starts from).",
               "", "| case | " + " | ".join(f"{n} {LANDMARK_GROUPS[n][0]}-{LANDMARK_GROUPS[n][1] - 1}" for n in names)
               + " |", "|---" * (len(names) + 1) + "|"]
-        for r in rec["cases"]:
-            if "landmark_pct_eye_groups" in r:
-                L.append(f"| {r['case']} | " + " | ".join(
-                    f"{r['landmark_pct_eye_groups'][n]:.2f} ({r['dlib_vs_truth_pct_eye_groups'][n]:.1f})" for n in names)
-                    + " |")
-        grouped = [r for r in rec["cases"] if "landmark_pct_eye_groups" in r]
+        for r in grouped:
+            L.append(f"| {r['case']} | " + " | ".join(
+                f"{r['landmark_pct_eye_groups'][n]:.2f} ({r['dlib_vs_truth_pct_eye_groups'][n]:.1f})" for n in names)
+                + " |")
         L.append("| **mean** | " + " | ".join(
             f"**{np.mean([r['landmark_pct_eye_groups'][n] for r in grouped]):.2f}** "
             f"({np.mean([r['dlib_vs_truth_pct_eye_groups'][n] for r in grouped]):.1f})" for n in names) + " |")
