@@ -31,9 +31,9 @@ def register(sub) -> None:
                    help="several photos of a face held still: fit one expression (default: one per photo)")
     p.add_argument("--no-landmark-offsets", action="store_true",
                    help="use dlib's points as they are (default: correct their learned gap to ICT's landmark vertices)")
-    p.add_argument("--slide-contour", action="store_true",
-                   help="let the jaw-contour landmarks slide along the face's projected outline (default: fixed "
-                        "vertices with the learned offset; measured in docs/reconstruct.md)")
+    p.add_argument("--slide-contour", action=argparse.BooleanOptionalAction, default=True,
+                   help="the jaw-contour landmarks slide along the face's projected outline (the default since 24 "
+                        "December); --no-slide-contour: fixed vertices with the learned offset (docs/reconstruct.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

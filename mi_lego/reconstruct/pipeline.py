@@ -58,7 +58,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 res: int | None = None, iters: int | None = None, lm_iters: int = 300, spp: int = 8, seed: int = 0,
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
-                smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = False,
+                smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
                 lm_kw: dict | None = None) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
@@ -75,8 +75,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     ``res`` is given); opt-in, measured in docs/reconstruct.md. ``res``: None for :data:`DEFAULT_RES`.
     ``freeze_gaze``: hold the gaze shapes at 0 in both fits (neither the landmarks nor the masked
     photo see the irises); ``slide_contour``: in both fits the jaw-contour landmarks slide along the
-    face's projected outline (:class:`.landmark_fit.ContourSlider`; opt-in, measured in
-    docs/reconstruct.md; default: fixed, offset vertices); ``lm_kw``: extra keyword arguments of :func:`.landmark_fit.fit_landmarks`
+    face's projected outline (:class:`.landmark_fit.ContourSlider`; the default since 24 December,
+    chosen on the tuning faces, docs/reconstruct.md; False: fixed, offset vertices); ``lm_kw``: extra keyword arguments of :func:`.landmark_fit.fit_landmarks`
     (e.g. ``w_exp``; the photometric one takes its own from ``refine_kw``)."""
     import torch
     from tqdm import tqdm

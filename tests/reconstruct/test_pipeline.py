@@ -12,11 +12,12 @@ pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
 skimage_data = pytest.importorskip("skimage.data")
 
 
-@pytest.mark.parametrize("flag,light_first", [([], True), (["--no-light-first"], False),
-                                              (["--light-first", "--slide-contour"], True)])
-def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first):
+@pytest.mark.parametrize("flag,light_first,slide", [([], True, True), (["--no-light-first"], False, True),
+                                                    (["--light-first", "--no-slide-contour"], True, False),
+                                                    (["--slide-contour"], True, True)])
+def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first, slide):
     """The light-first schedule is the default; --no-light-first switches it off; the sliding jaw
-    contour is opt-in (--slide-contour runs both fits with it)."""
+    contour is the default too (both fits), --no-slide-contour fixes it to its offset vertices."""
     from PIL import Image
 
     from mi_lego.cli import main
@@ -31,7 +32,7 @@ def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_firs
     rec = json.loads((out / "reconstruction.json").read_text())
     assert rec["settings"]["light_first"] is light_first and rec["settings"]["iters"] == 4
     assert rec["settings"]["refine"] == (LIGHT_FIRST if light_first else {})
-    assert rec["settings"]["slide_contour"] is ("--slide-contour" in flag)
+    assert rec["settings"]["slide_contour"] is slide
     assert all((out / f).is_file() for f in rec["files"])
 
 
