@@ -6,7 +6,8 @@ at the origin looking down -z, y up), and to pixel ``(cx + f x/(-z), cy - f y/(-
 principal point ``(cx, cy)`` at the photo's centre. ``R`` is an axis-angle vector ``rvec``.
 
 Loss: a robust (Charbonnier / pseudo-Huber) landmark distance in units of the detected eye
-distance, the jaw contour (points 0-16, which do not slide along the 3D jaw here) down-weighted,
+distance, the jaw contour (points 0-16: fixed vertices by default; ``slide_contour`` -- which
+:func:`.pipeline.reconstruct` sets by default -- lets them slide along the outline) down-weighted,
 plus Gaussian priors on identity (ICT's modes are unit-variance), an L1 prior on the (sparse,
 [0, 1]-clamped) expression weights and a log-normal prior on the focal length.
 """
