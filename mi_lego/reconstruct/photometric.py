@@ -313,8 +313,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     ``share_expression``: one expression for every photo (photo 1's initial one), as for a face that
     holds still while the photos are taken. ``light_search``: the initial light direction by a search
     over directions (default) or by the first-order SH fit (:func:`estimate_light`).
-    Lighting: ``ambient0`` / ``sun0`` start the ambient and directional strengths (the ambient start
-    sets the albedo / light scale, which a photo does not determine), ``lr_light`` their Adam step;
+    Lighting: ``ambient0`` / ``sun0`` start the ambient and directional strengths (the albedo / light
+    scale, which a photo does not determine, starts from them; without a gauge Adam's first steps,
+    each about ``lr_light`` long, move it: 0.45 -> 0.53 ambient after one step of the light-first
+    schedule), ``lr_light`` their Adam step;
     ``warm_frac`` / ``warm_smooth``: the first fraction of the iterations with the albedo smoothness
     weight multiplied (the light settles before the texture can take up the shading), after which
     the texture's Adam state is reset and the light's step becomes ``lr_light_after`` (None: unchanged);
