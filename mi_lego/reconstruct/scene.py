@@ -6,9 +6,11 @@ directional light; ``direct_projective`` (sppi = 0) for visibility-aware gradien
 (camera-space positions and normals of the UV-split mesh, the albedo texture, ambient RGB,
 sun RGB) and carries gradients to all of them. Like :mod:`mi_lego.render.renderer`, it does
 not use ``dr.wrap``: each forward call saves what it rendered and its backward writes it back
-before the backward pass (the renderer's :func:`~mi_lego.render.adjoint.render_backward_fused`,
-22 % faster per fitting step at 256 px than Mitsuba's ``render_backward``), so several renders
-before one ``loss.backward()`` get their own gradients.
+before the backward pass through the renderer's :func:`~mi_lego.render.adjoint.render_backward_fused`
+(22 % faster per fitting step at 256 px than Mitsuba's ``render_backward``), so several renders
+before one ``loss.backward()`` get their own gradients. The positions are written back only when
+another write came in between: a differentiable forward leaves its own in the scene,
+gradient-enabled, which saves one acceleration-structure rebuild per step (as the renderer does).
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from ..render.escape import patch_escape_rays
 #: kernels, silhouette shading on the visible samples only; same gradients in distribution as
 #: Mitsuba's ``render_backward``, which False selects).
 USE_FUSED = True
+#: A differentiable forward leaves its positions in the scene for its backward (one
+#: acceleration-structure rebuild per step, not two; False: the backward writes them again, the
+#: baseline of ``scripts/bench_reconstruct.py``).
+REUSE_POSITIONS = True
 
 
 def _look_at_dir(mi, d):
@@ -106,6 +112,10 @@ class PhotoScene:
         # no surface emits: BSDF rays as occlusion tests, the same images (render.escape)
         patch_escape_rays(self.integrator, self.scene)
         self._hide_bg = background
+        # (token, positions) of the last differentiable forward when they are still in the scene,
+        # gradient-enabled: its backward reuses them instead of writing them again (as the rig's
+        # renderer does, docs/render.md)
+        self._resident = None
 
     def __del__(self):
         try:
@@ -150,9 +160,12 @@ class PhotoScene:
 
     # -- writing -----------------------------------------------------------------------
     def _write(self, pos, nrm, tex, amb, sun) -> None:
-        mi = self.mi
-        self.params[self.k_pos] = pos
-        self.params.update()
+        """Write every input; ``pos`` None: the positions in the scene stay (no acceleration-structure
+        rebuild, which a position write costs: about 30 ms of a 0.2 s fitting step at 160 px)."""
+        if pos is not None:
+            self._resident = None
+            self.params[self.k_pos] = pos
+            self.params.update()
         self.params[self.k_nrm] = nrm
         self.params[self.k_tex] = tex
         self.params[self.k_amb] = amb
@@ -189,6 +202,7 @@ class PhotoScene:
             self._aov = mi.load_dict({"type": "aov", "aovs": "dd:depth"})
         p = np.asarray(pos.detach() if isinstance(pos, torch.Tensor) else pos, dtype=np.float32)
         with dr.suspend_grad():
+            self._resident = None
             self.params[self.k_pos] = mi.Float(p.reshape(-1))
             self.params.update()
             img = np.array(mi.render(self.scene, sensor=self.sensor, integrator=self._aov, spp=spp), np.float32)
@@ -202,8 +216,19 @@ class _PhotoRender(torch.autograd.Function):
 
         st = tuple(np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32) for x in (pos, nrm, tex, amb, sun))
         ctx.scene, ctx.state, ctx.seed = scene, st, seed
+        ctx.token = object()
+        state = scene._mi(st)
+        if REUSE_POSITIONS and any(ctx.needs_input_grad[:5]):
+            # a backward will follow: the positions go in gradient-enabled (outside suspend_grad,
+            # where enable_grad is a no-op) and stay, so that it needs no second rebuild
+            if ctx.needs_input_grad[0]:
+                dr.enable_grad(state[0])
+            scene._write(*state)
+            scene._resident = (ctx.token, state[0])
+        else:
+            with dr.suspend_grad():
+                scene._write(*state)
         with dr.suspend_grad():
-            scene._write(*scene._mi(st))
             img = scene.mi.render(scene.scene, sensor=scene.sensor, integrator=scene.integrator, seed=seed, spp=scene.spp)
         return torch.from_numpy(np.array(img, dtype=np.float32)[..., :3].copy())
 
@@ -216,10 +241,15 @@ class _PhotoRender(torch.autograd.Function):
         pos, nrm, tex, amb, sun = sc._mi(ctx.state)
         # only what torch asks for: with the geometry held (the albedo polish) no silhouette work
         need = ctx.needs_input_grad[:5]
+        resident = sc._resident is not None and sc._resident[0] is ctx.token
+        if resident:
+            pos = sc._resident[1]  # this forward's positions, still in the scene: no rebuild
+            if need[0]:
+                dr.clear_grad(pos)
         for v, nd in zip((pos, nrm, tex, amb, sun), need):
             if nd:
                 dr.enable_grad(v)
-        sc._write(pos, nrm, tex, amb, sun)
+        sc._write(None if resident else pos, nrm, tex, amb, sun)
         g = np.ascontiguousarray(grad.detach().cpu().numpy(), dtype=np.float32)
         seed_grad = int(mi.sample_tea_32(ctx.seed, 1)[0])
         if USE_FUSED:

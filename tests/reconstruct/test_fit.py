@@ -503,3 +503,46 @@ def test_scene_fused_backward_matches_mitsubas(setup, monkeypatch):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
     cos = torch.nn.functional.cosine_similarity(out[False][0], out[True][0], dim=0)
     assert cos > 0.9, cos
+
+
+def test_scene_backward_reuses_the_forwards_positions(setup):
+    """A differentiable forward leaves its positions in the scene, gradient-enabled, and its backward
+    uses them: one position write (one acceleration-structure rebuild) per forward + backward instead
+    of two. The image is the same as a backward that writes them again (the fallback when another
+    render came in between, which the second case forces). The gradients are the same estimator but
+    not the same samples: with the positions gradient-enabled at the forward's write, Mitsuba 3.9.1
+    draws a few samples differently (cause not found; on 48 seeds both paths' mean vertex gradient
+    is as close to an independent 96-seed reference, cosine 0.792 / 0.794)."""
+    from mi_lego.reconstruct.photometric import vertex_normals
+
+    m, _ = setup
+    sc, v0, src = _front_scene(setup, 40, 4)
+    w = torch.rand(40, 40, 3, generator=torch.Generator().manual_seed(3))
+    write, writes = sc._write, []
+
+    def counted(pos, *rest):
+        writes.append(pos is not None)
+        return write(pos, *rest)
+
+    sc._write = counted
+    sc.render_np(v0[src], vertex_normals(v0, m.faces)[src], torch.full((128, 256, 3), 0.5),
+                 torch.full((3,), 0.4), torch.full((3,), 2.0))  # the first-render quirk (docs/reconstruct.md, Limits)
+    out = []
+    for rewrite in (False, True):
+        v = v0.clone().requires_grad_(True)
+        tex = torch.full((128, 256, 3), 0.5, requires_grad=True)
+        amb, sun = torch.full((3,), 0.4, requires_grad=True), torch.full((3,), 2.0, requires_grad=True)
+        writes.clear()
+        img = sc.render(v[src], vertex_normals(v, m.faces)[src], tex, amb, sun, seed=5)
+        if rewrite:
+            sc._resident = None  # as if another render had overwritten the positions
+        (img * w).sum().backward()
+        out.append((img, v.grad.flatten(), tex.grad.flatten(), torch.cat([amb.grad, sun.grad]), sum(writes)))
+    (img0, gv0, gt0, gl0, n0), (img1, gv1, gt1, gl1, n1) = out
+    assert (n0, n1) == (1, 2), (n0, n1)
+    torch.testing.assert_close(img0, img1, rtol=0, atol=0)
+    cos = torch.nn.functional.cosine_similarity
+    assert gv0.abs().max() > 0
+    assert cos(gt0, gt1, dim=0) > 0.99, cos(gt0, gt1, dim=0)
+    assert cos(gv0, gv1, dim=0) > 0.9, cos(gv0, gv1, dim=0)  # two independent seeds: about 0.08
+    torch.testing.assert_close(gl0, gl1, rtol=0.02, atol=0.0)
