@@ -43,8 +43,6 @@ def main(argv=None) -> int:
                     help="output stem (.json and .md are added)")
     args = ap.parse_args(argv)
 
-    import torch
-
     import mi_lego.reconstruct.scene as scene_mod
     from mi_lego.export.uv import ict_uvs
     from mi_lego.face import FaceModel
@@ -52,7 +50,6 @@ def main(argv=None) -> int:
     from mi_lego.reconstruct.photometric import LIGHT_FIRST, make_crop, refine
     from mi_lego.reconstruct.synth import procedural_albedo, render_photo
 
-    torch.manual_seed(0)
     model = FaceModel("head")
     uvs = ict_uvs(model.faces.numpy(), model.n_verts)
     ident = model.sample_identity(1, 9100)[0].numpy()
@@ -79,7 +76,7 @@ def main(argv=None) -> int:
                   flush=True)
     finally:
         scene_mod.REUSE_POSITIONS = True
-    (dname, dt), (bname, bt) = times.items()
+    dt, bt = times.values()
     paired = [b / d for d, b in zip(dt, bt)]
     q = statistics.quantiles(paired, n=4) if len(paired) > 1 else [paired[0]] * 3
     rec = {"script": "scripts/bench_reconstruct.py",
