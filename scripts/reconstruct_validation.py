@@ -429,7 +429,8 @@ def summarise(rows):
 def markdown(rec) -> str:
     L = ["# Reconstruction validation (synthetic photos, known truth)", "",
          "Written by `scripts/reconstruct_validation.py`; method and definitions in its docstring and in "
-         "docs/reconstruct.md. Photos: " + rec["settings"]["photo"]
+         "docs/reconstruct.md. Faces: identity seed " + str(rec["settings"].get("seed_identity", "?"))
+         + ", expression seed " + str(rec["settings"].get("seed_expression", "?")) + ". Photos: " + rec["settings"]["photo"]
          + (", with the eyes and mouth interior" if rec["settings"].get("photo_interior") else ", holes at the eyes and mouth")
          + f"; iterations {rec['settings']['iters']} "
          f"(1 view) / {rec['settings']['iters_multi']} (3 views); learned dlib -> ICT landmark correction "

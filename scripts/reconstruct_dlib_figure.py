@@ -1,0 +1,60 @@
+"""dlib's 68 points (red) against the true projections of ICT's landmark vertices (green) on the
+single-photo validation cases of one face set: what the fit starts from, at a glance.
+
+    python scripts/reconstruct_dlib_figure.py --photo-cache DIR --seed-identity 8200 \
+        --out docs/reconstruct_seed8200_dlib.png
+
+``DIR`` is the ``--photo-cache`` folder of a ``scripts/reconstruct_validation.py`` run with the
+same identity seed (the photos and their truth are read from it; nothing is rendered here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+CASES = ("face0_front_plain", "face1_front_clutter_expr", "face2_front_clutter")
+
+
+def main() -> int:
+    from PIL import Image, ImageDraw
+
+    from mi_lego.reconstruct.detect import LandmarkDetector
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--photo-cache", required=True)
+    ap.add_argument("--seed-identity", type=int, required=True)
+    ap.add_argument("--size", type=int, default=640, help="the validation photos' size (pixels)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    det = LandmarkDetector()
+    tiles = []
+    for name in CASES:
+        f = Path(args.photo_cache) / f"{name}_{args.size}_{args.seed_identity}_interior.npz"
+        if not f.is_file():
+            sys.exit(f"{f}: not found (run scripts/reconstruct_validation.py --seed-identity "
+                     f"{args.seed_identity} --photo-cache {args.photo_cache} first)")
+        d = np.load(f, allow_pickle=False)
+        rgb = d["0/rgb"]
+        box, _ = det.faces(rgb)[0]
+        lm = det.landmarks(rgb, box)
+        im = Image.fromarray(rgb)
+        draw = ImageDraw.Draw(im)
+        for pts, col in ((d["0/landmarks"], (0, 255, 0)), (lm, (255, 0, 0))):
+            for x, y in pts:
+                draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col)
+        draw.rectangle(box, outline=(0, 0, 255), width=2)
+        s = args.size
+        tiles.append(np.asarray(im)[s * 5 // 32: s * 27 // 32, s * 5 // 32: s * 27 // 32])
+    strip = Image.fromarray(np.concatenate(tiles, 1))
+    strip = strip.resize((strip.width * 3 // 4, strip.height * 3 // 4))
+    strip.save(args.out, optimize=True)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
