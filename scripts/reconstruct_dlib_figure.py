@@ -39,7 +39,10 @@ def main() -> int:
                      f"{args.seed_identity} --photo-cache {args.photo_cache} first)")
         d = np.load(f, allow_pickle=False)
         rgb = d["0/rgb"]
-        box, _ = det.faces(rgb)[0]
+        found = det.faces(rgb)
+        if not found:
+            sys.exit(f"{f}: dlib finds no face in this photo")
+        box = found[0][0]
         lm = det.landmarks(rgb, box)
         im = Image.fromarray(rgb)
         draw = ImageDraw.Draw(im)
