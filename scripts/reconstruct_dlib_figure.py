@@ -12,33 +12,30 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
-
-CASES = ("face0_front_plain", "face1_front_clutter_expr", "face2_front_clutter")
 
 
 def main() -> int:
     from PIL import Image, ImageDraw
 
     from mi_lego.reconstruct.detect import LandmarkDetector
+    from reconstruct_validation import SIZE, cases, load_cached_photos, photo_cache_path
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--photo-cache", required=True)
     ap.add_argument("--seed-identity", type=int, required=True)
-    ap.add_argument("--size", type=int, default=640, help="the validation photos' size (pixels)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     det = LandmarkDetector()
     tiles = []
-    for name in CASES:
-        f = Path(args.photo_cache) / f"{name}_{args.size}_{args.seed_identity}_interior.npz"
+    for c in [c for c in cases(False) if len(c["views"]) == 1]:
+        f = photo_cache_path(args.photo_cache, c["name"], args.seed_identity)
         if not f.is_file():
             sys.exit(f"{f}: not found (run scripts/reconstruct_validation.py --seed-identity "
                      f"{args.seed_identity} --photo-cache {args.photo_cache} first)")
-        d = np.load(f, allow_pickle=False)
-        rgb = d["0/rgb"]
+        truth = load_cached_photos(f)[0]
+        rgb = truth.rgb
         found = det.faces(rgb)
         if not found:
             sys.exit(f"{f}: dlib finds no face in this photo")
@@ -46,11 +43,11 @@ def main() -> int:
         lm = det.landmarks(rgb, box)
         im = Image.fromarray(rgb)
         draw = ImageDraw.Draw(im)
-        for pts, col in ((d["0/landmarks"], (0, 255, 0)), (lm, (255, 0, 0))):
+        for pts, col in ((truth.landmarks, (0, 255, 0)), (lm, (255, 0, 0))):
             for x, y in pts:
                 draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col)
         draw.rectangle(box, outline=(0, 0, 255), width=2)
-        s = args.size
+        s = SIZE
         tiles.append(np.asarray(im)[s * 5 // 32: s * 27 // 32, s * 5 // 32: s * 27 // 32])
     strip = Image.fromarray(np.concatenate(tiles, 1))
     strip = strip.resize((strip.width * 3 // 4, strip.height * 3 // 4))

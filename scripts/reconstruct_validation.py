@@ -190,7 +190,8 @@ def _save_photos(path: Path, truths) -> None:
     tmp.replace(path)
 
 
-def _load_photos(path: Path):
+def load_cached_photos(path: Path):
+    """The SynthPhoto truths of one case, from a ``--photo-cache`` file (:func:`photo_cache_path`)."""
     from mi_lego.reconstruct.synth import SynthPhoto
 
     with np.load(path, allow_pickle=False) as z:
@@ -204,13 +205,17 @@ def _load_photos(path: Path):
     return out
 
 
+def photo_cache_path(photo_cache: str, name: str, seed: int, interior: bool = True) -> Path:
+    """Where ``--photo-cache`` keeps case ``name``'s photos for identity seed ``seed``."""
+    return Path(photo_cache) / f"{name}_{SIZE}_{seed}{'_interior' if interior else ''}.npz"
+
+
 def photos(c, cache, model, uvs, alb, ident, ex, work: Path, photo_cache: str, seed: int, interior=None):
     """Render (or load from ``photo_cache``) case ``c``'s photos: JPEG paths and SynthPhoto truths.
     ``interior``: :func:`interior_truth`'s pair, or None (holes at the eyes and mouth)."""
-    tag = "_interior" if interior is not None else ""
-    pc = Path(photo_cache) / f"{c['name']}_{SIZE}_{seed}{tag}.npz" if photo_cache else None
+    pc = photo_cache_path(photo_cache, c["name"], seed, interior is not None) if photo_cache else None
     if pc is not None and pc.is_file():
-        truths = _load_photos(pc)
+        truths = load_cached_photos(pc)
     else:
         truths = []
         for j, yaw in enumerate(c["views"]):
