@@ -1,5 +1,7 @@
 """dlib's 68 points (red) against the true projections of ICT's landmark vertices (green) on the
-single-photo validation cases of one face set: what the fit starts from, at a glance.
+single-photo validation cases of one face set: what the fit starts from, at a glance. Contour
+points that :func:`mi_lego.reconstruct.detect.off_skin_contour` flags (left out of the fit by
+default) are ringed in yellow.
 
     python scripts/reconstruct_dlib_figure.py --photo-cache DIR --seed-identity 8200 \
         --out docs/reconstruct_seed8200_dlib.png
@@ -19,7 +21,7 @@ import numpy as np
 def main() -> int:
     from PIL import Image, ImageDraw
 
-    from mi_lego.reconstruct.detect import LandmarkDetector
+    from mi_lego.reconstruct.detect import LandmarkDetector, off_skin_contour
     from reconstruct_validation import SIZE, cases, load_cached_photos, photo_cache_path
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -46,6 +48,8 @@ def main() -> int:
         for pts, col in ((truth.landmarks, (0, 255, 0)), (lm, (255, 0, 0))):
             for x, y in pts:
                 draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=col)
+        for x, y in lm[off_skin_contour(rgb, lm)]:
+            draw.ellipse([x - 7, y - 7, x + 7, y + 7], outline=(255, 230, 0), width=2)
         draw.rectangle(box, outline=(0, 0, 255), width=2)
         s = SIZE
         tiles.append(np.asarray(im)[s * 5 // 32: s * 27 // 32, s * 5 // 32: s * 27 // 32])

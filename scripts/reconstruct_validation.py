@@ -257,7 +257,7 @@ def main() -> int:
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
-                         "'slide_contour' and "
+                         "'slide_contour', 'check_contour' and "
                          "'res' to reconstruct")
     args = ap.parse_args()
     if args.out is None:
@@ -296,7 +296,7 @@ def main() -> int:
         try:
             kw = json.loads(args.refine_kw)
             # reconstruct's own arguments among the tuning keys
-            own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze", "slide_contour") if k in kw}
+            own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze", "slide_contour", "check_contour") if k in kw}
             lm_kw = {k[3:]: kw.pop(k) for k in list(kw) if k.startswith("lm_")}  # fit_landmarks' own
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
@@ -389,7 +389,7 @@ def main() -> int:
                         # the library defaults these runs used (refine_kw overrides them)
                         "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
                                      **{k: inspect.signature(reconstruct).parameters[k].default
-                                        for k in ("freeze_gaze", "slide_contour")}}}}
+                                        for k in ("freeze_gaze", "slide_contour", "check_contour")}}}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     atomic_write_text(out.with_suffix(".md"), markdown(rec))
     if figs:
@@ -445,6 +445,7 @@ def markdown(rec) -> str:
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, gaze "
             f"{'held at 0' if d['freeze_gaze'] else 'fitted'}"
             + (f", jaw contour {'sliding' if d['slide_contour'] else 'on fixed vertices'}" if "slide_contour" in d else "")
+            + (f", off-skin contour points {'left out' if d['check_contour'] else 'kept'}" if "check_contour" in d else "")
             if (d := rec["settings"].get("defaults")) else "")
          + f"; fitting renders {rec['settings'].get('res') or 160} px; total run {rec['time_s']:.0f} s on "
          f"{rec['machine']['cpu_count']} cores.", "",

@@ -34,6 +34,10 @@ def register(sub) -> None:
     p.add_argument("--slide-contour", action=argparse.BooleanOptionalAction, default=True,
                    help="the jaw-contour landmarks slide along the face's projected outline (the default since 24 "
                         "December); --no-slide-contour: fixed vertices with the learned offset (docs/reconstruct.md)")
+    p.add_argument("--contour-check", action=argparse.BooleanOptionalAction, default=True,
+                   help="leave out dlib's jaw-contour points whose inside is not skin-coloured (on a background "
+                        "edge) and keep the background there out of the skin mask (the default since 24 December); "
+                        "--no-contour-check: use every point")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -50,7 +54,8 @@ def run(args) -> int:
                     iters=args.iters, lm_iters=args.lm_iters, spp=args.spp, seed=args.seed, progress=not args.quiet,
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
                     same_expression=args.same_expression, light_first=args.light_first,
-                    smooth_fit=args.smooth_fit, slide_contour=args.slide_contour)
+                    smooth_fit=args.smooth_fit, slide_contour=args.slide_contour,
+                    check_contour=args.contour_check)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

@@ -168,6 +168,21 @@ class LandmarkFit:
     rms_eye: np.ndarray
 
 
+def fitted_landmarks(model, fit: LandmarkFit, offsets: np.ndarray | None = None) -> list[np.ndarray]:
+    """Where ``fit`` puts ICT's landmark vertices (+ ``offsets`` (68, 3) model units; contour not slid)
+    in each photo: P arrays float64 (68, 2) px."""
+    with torch.no_grad():
+        out = []
+        for p, cam in enumerate(fit.cameras):
+            v = model(torch.as_tensor(fit.identity, dtype=torch.float32)[None],
+                      torch.as_tensor(fit.expression[p], dtype=torch.float32)[None])[0][model.landmarks].double()
+            if offsets is not None:
+                v = v + torch.as_tensor(offsets, dtype=torch.float64)
+            xc = to_camera(v, torch.as_tensor(cam.rvec), torch.as_tensor(cam.t))
+            out.append(project(xc, cam.f, cam.cx, cam.cy).numpy())
+    return out
+
+
 def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
     return torch.sqrt(r2 + eps * eps) - eps
 
@@ -175,7 +190,7 @@ def _charbonnier(r2: torch.Tensor, eps: float = 0.02) -> torch.Tensor:
 def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int]], *, iters: int = 400,
                   w_id: float = 2e-3, w_exp: float | None = None, share_expression: bool = False,
                   focal: float | None = None, share_focal: bool = False, offsets: np.ndarray | None = None,
-                  frozen_expr=(), slide_contour: bool = False, progress=None) -> LandmarkFit:
+                  frozen_expr=(), slide_contour: bool = False, point_weights=None, progress=None) -> LandmarkFit:
     """Fit ``model`` (a :class:`mi_lego.face.FaceModel`) to 68-point ``landmarks`` (P arrays (68, 2),
     pixels) of P photos of one person (sizes (W, H)). One identity; expression, pose and focal
     length per photo (``share_expression``: one expression; ``focal``: fixed focal, pixels;
@@ -184,7 +199,9 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
     ICT definition gap, :mod:`.landmark_offsets`); the reported RMS is against the offset points.
     ``w_exp``: the L1 expression prior's weight (None: :data:`EXPRESSION_PRIOR`); ``frozen_expr``:
     expression indices held at 0 (e.g. :func:`gaze_indices`, which 68 landmarks do not see).
-    ``slide_contour``: the jaw contour slides along the face's outline (:class:`ContourSlider`)."""
+    ``slide_contour``: the jaw contour slides along the face's outline (:class:`ContourSlider`).
+    ``point_weights``: None, or P arrays (68,) multiplying :func:`landmark_weights` per photo (0 leaves
+    a point out, e.g. one :func:`.detect.off_skin_contour` flags)."""
     if w_exp is None:
         w_exp = EXPRESSION_PRIOR
     P = len(landmarks)
@@ -205,7 +222,9 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
         Ber = model.expression_basis.reshape(model.n_expression, -1, 3)[:, ridx].double()
     eyes = torch.tensor([float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in landmarks],
                         dtype=torch.float64)
-    w = landmark_weights().double()
+    ws = [landmark_weights().double() * (1.0 if point_weights is None else torch.as_tensor(point_weights[p],
+                                                                                         dtype=torch.float64))
+          for p in range(P)]
     eye3 = float(torch.linalg.norm(nb[36:42].mean(0) - nb[42:48].mean(0)))
     f0 = [float(focal) if focal else FOCAL_PRIOR * max(W, H) for (W, H) in sizes]
     cxy = [(W / 2.0, H / 2.0) for (W, H) in sizes]
@@ -239,7 +258,7 @@ def fit_landmarks(model, landmarks: list[np.ndarray], sizes: list[tuple[int, int
                 uv = slider.apply(uv, vcr, lambda x: project(x, fp, *cxy[p]), tgt[p])
             r2 = ((uv - tgt[p]) ** 2).sum(-1) / eyes[p] ** 2
             per.append(r2.detach())
-            total = total + (w * _charbonnier(r2)).sum() / w.sum()
+            total = total + (ws[p] * _charbonnier(r2)).sum() / ws[p].sum()
         total = total / P
         if focal is None:
             total = total + 1e-3 * (((logf - logf0[:len(logf)]) / FOCAL_LOG_SD) ** 2).mean()

@@ -125,9 +125,53 @@ def face_mask(lm_crop: np.ndarray, res: int) -> np.ndarray:
     return m
 
 
-def make_crop(rgb: np.ndarray, lm: np.ndarray, res: int, margin: float = 1.7) -> tuple[Crop, np.ndarray]:
-    """Square crop around the landmarks (side = ``margin`` x their larger extent); returns the crop
-    and the landmarks in crop pixels."""
+#: :func:`skin_mask`: a mask pixel near the outline is not skin when its chromaticity lies further than
+#: this (Mahalanobis units) from the skin's around the nose tip.
+SKIN_MAHALANOBIS = 3.5
+
+
+def chromaticity(linear: np.ndarray) -> np.ndarray:
+    """float64 (..., 2): r and g over r + g + b of ``linear`` (..., 3) linear RGB (1e-4 added to
+    each channel, so that black has one)."""
+    x = np.asarray(linear, np.float64) + 1e-4
+    return x[..., :2] / x.sum(-1, keepdims=True)
+
+
+def skin_distance2(chroma: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
+    """Squared Mahalanobis distance (...,) of ``chroma`` (..., 2) from the pixels ``ref`` (N, 2)
+    (a skin sample); None when ``ref`` has fewer than 20 pixels (too few to say what skin is)."""
+    if len(ref) < 20:
+        return None
+    d = chroma - ref.mean(0)
+    return np.einsum("...i,ij,...j->...", d, np.linalg.inv(np.cov(ref.T) + 1e-6 * np.eye(2)), d)
+
+
+def skin_mask(linear: np.ndarray, mask: np.ndarray, lm_crop: np.ndarray, near: np.ndarray,
+              threshold: float = SKIN_MAHALANOBIS) -> np.ndarray:
+    """``mask`` bool (res, res) without the pixels within 0.25 eye distances of its edge and 0.5 of a
+    point of ``near`` (K, 2) crop px whose chromaticity (of ``linear`` float (res, res, 3)) is more
+    than ``threshold`` Mahalanobis units from the skin's, measured in the mask within 0.8 eye
+    distances of the nose tip (``lm_crop`` (68, 2) crop px, point 30)."""
+    from scipy import ndimage
+
+    chroma = chromaticity(linear)
+    eye = np.linalg.norm(lm_crop[36:42].mean(0) - lm_crop[42:48].mean(0))
+    yy, xx = np.mgrid[:mask.shape[0], :mask.shape[1]]
+    m2 = skin_distance2(chroma, chroma[mask & ((xx - lm_crop[30, 0]) ** 2 + (yy - lm_crop[30, 1]) ** 2 < (0.8 * eye) ** 2)])
+    if m2 is None:
+        return mask
+    near = np.asarray(near, np.float64).reshape(-1, 2)
+    close = ((xx[..., None] - near[:, 0]) ** 2 + (yy[..., None] - near[:, 1]) ** 2 < (0.5 * eye) ** 2).any(-1)
+    band = ndimage.distance_transform_edt(mask) < 0.25 * eye
+    return mask & ~(band & close & (m2 >= threshold ** 2))
+
+
+def make_crop(rgb: np.ndarray, lm: np.ndarray, res: int, margin: float = 1.7,
+              mask_lm: np.ndarray | None = None, skin_near: np.ndarray | None = None) -> tuple[Crop, np.ndarray]:
+    """Square crop around the landmarks ``lm`` (68, 2) px (side = ``margin`` x their larger extent);
+    returns the crop and the landmarks in crop pixels. ``mask_lm`` (68, 2) px: the skin mask's
+    landmarks when they differ from ``lm`` (None: ``lm``); ``skin_near`` (K, 2) px: drop the mask's
+    non-skin pixels near its edge around these points (:func:`skin_mask`; None: none)."""
     from PIL import Image
 
     lo, hi = lm.min(0), lm.max(0)
@@ -142,8 +186,11 @@ def make_crop(rgb: np.ndarray, lm: np.ndarray, res: int, margin: float = 1.7) ->
     srgb = np.asarray(im, dtype=np.uint8)
     valid = np.asarray(ones) > 250
     lmc = (lm - [x0, y0]) * scale
-    mask = face_mask(lmc, res) & valid
-    return Crop(x0, y0, scale, srgb_to_linear(srgb / 255.0).astype(np.float32), srgb, valid, mask), lmc
+    mask = face_mask(lmc if mask_lm is None else (np.asarray(mask_lm) - [x0, y0]) * scale, res) & valid
+    lin = srgb_to_linear(srgb / 255.0).astype(np.float32)
+    if skin_near is not None and len(skin_near):
+        mask = skin_mask(lin, mask, lmc, (np.asarray(skin_near) - [x0, y0]) * scale)
+    return Crop(x0, y0, scale, lin, srgb, valid, mask), lmc
 
 
 def _visible_in_mask(verts_cam: np.ndarray, normals_cam: np.ndarray, crop: Crop, f: float, cx: float, cy: float):
@@ -305,7 +352,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, polish_iters: int = 0, polish_smooth: float = 20.0,
-           frozen_expr=(), slide_contour: bool = False, progress=None, seed: int = 0) -> PhotoFit:
+           frozen_expr=(), slide_contour: bool = False, point_weights=None, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -331,7 +378,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     suits the light and the shape, and the polish gives back the photo's detail (0: none).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
     expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
-    landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`).
+    landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`);
+    ``point_weights``: None, or P arrays (68,) multiplying the landmark term's weights per photo (as in
+    :func:`.landmark_fit.fit_landmarks`).
     :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
     search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
     and validation faces and the portraits in docs/reconstruct.md."""
@@ -389,7 +438,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
 
     lmt = [torch.as_tensor(l, dtype=torch.float32) for l in lm_full]
     eyes = [float(np.linalg.norm(l[36:42].mean(0) - l[42:48].mean(0))) for l in lm_full]
-    lw = landmark_weights()
+    lws = [landmark_weights() * (1.0 if point_weights is None else torch.as_tensor(point_weights[p], dtype=torch.float32))
+           for p in range(P)]
     slider = ContourSlider(model) if slide_contour else None
     d_lm = torch.zeros(68, 3) if offsets is None else torch.as_tensor(offsets, dtype=torch.float32)
 
@@ -470,7 +520,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                 uvl = slider.apply(uvl, to_camera(verts[p][slider.region], rvec[p], tvec[p]),
                                    lambda x: project(x, f, cam.cx, cam.cy), lmt[p])
             r2 = ((uvl - lmt[p]) ** 2).sum(-1) / eyes[p] ** 2
-            lm_loss = (lw * torch.sqrt(r2 + 4e-4)).sum() / lw.sum()
+            lm_loss = (lws[p] * torch.sqrt(r2 + 4e-4)).sum() / lws[p].sum()
             total = total + (photo + w_lm * lm_loss) / P
         ws = w_smooth * (warm_smooth if warm else 1.0)  # light first, against a smooth albedo
         reg = albedo_reg(ws)

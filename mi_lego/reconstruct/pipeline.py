@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path, atomic_write_text
-from .detect import MIN_EYE_PX, Detection, LandmarkDetector
+from .detect import MIN_EYE_PX, Detection, LandmarkDetector, off_skin_contour
 from .image import Photo, ReconstructError, load_photo
 
 LICENCE_NOTE = ("dlib's 68-point landmark model (face_recognition_models) was trained on iBUG 300-W, "
@@ -59,7 +59,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
                 smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
-                lm_kw: dict | None = None) -> dict:
+                lm_kw: dict | None = None, check_contour: bool = True) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -77,13 +77,19 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     photo see the irises); ``slide_contour``: in both fits the jaw-contour landmarks slide along the
     face's projected outline (:class:`.landmark_fit.ContourSlider`; the default since 24 December,
     chosen on the tuning faces, docs/reconstruct.md; False: fixed, offset vertices); ``lm_kw``: extra keyword arguments of :func:`.landmark_fit.fit_landmarks`
-    (e.g. ``w_exp``; the photometric one takes its own from ``refine_kw``)."""
+    (e.g. ``w_exp``; the photometric one takes its own from ``refine_kw``). ``check_contour``: leave
+    out of both fits the jaw-contour points whose inside is not skin-coloured
+    (:func:`.detect.off_skin_contour`: dlib put them on a background edge); the skin mask is then
+    drawn through where the landmark fit puts those points, less its non-skin pixels near them
+    (:func:`.photometric.skin_mask`; the photo's notes and ``metrics.contour_left_out`` name the
+    points). The default since 24 December (measured in docs/reconstruct.md); it changes nothing on
+    a photo where no point is flagged."""
     import torch
     from tqdm import tqdm
 
     from ..export.uv import ict_uvs
     from ..face import FaceModel
-    from .landmark_fit import EXPRESSION_PRIOR, fit_landmarks, gaze_indices
+    from .landmark_fit import EXPRESSION_PRIOR, fit_landmarks, fitted_landmarks, gaze_indices
     from .landmark_offsets import landmark_offsets
     from .photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI,
                               SMOOTH_FIT, SMOOTH_FIT_RES, make_crop, refine)
@@ -105,6 +111,12 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     if iters is None:
         iters = (LIGHT_FIRST_ITERS if P == 1 else LIGHT_FIRST_ITERS_MULTI) if light_first else DEFAULT_ITERS
     offsets = landmark_offsets() if lm_offsets else None
+    off = [off_skin_contour(ph.rgb, d.landmarks) if check_contour else np.zeros(68, bool) for ph, d in zip(photos, dets)]
+    for ph, o in zip(photos, off):
+        if o.any():
+            ph.notes.append(f"dlib's jaw-contour points {', '.join(map(str, np.flatnonzero(o)))} lie off the skin "
+                            "(a background edge?): left out of the fit")
+    point_weights = [(~o).astype(np.float64) for o in off] if any(o.any() for o in off) else None
     bar = tqdm(total=lm_iters + iters + int(refine_kw.get("polish_iters", 0)), desc="reconstruct", unit="it", disable=not progress, leave=False)
     try:
         t1 = time.perf_counter()
@@ -112,13 +124,17 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
         init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
                              offsets=offsets, progress=bar.update, share_focal=same_camera and P > 1,
                              share_expression=same_expression and P > 1, frozen_expr=frozen,
-                             **{"slide_contour": slide_contour, **(lm_kw or {})})
+                             point_weights=point_weights, **{"slide_contour": slide_contour, **(lm_kw or {})})
         t_lm = time.perf_counter() - t1
-        crops = [make_crop(ph.rgb, d.landmarks, res)[0] for ph, d in zip(photos, dets)]
+        fitted = fitted_landmarks(model, init, offsets) if point_weights is not None else [None] * P
+        crops = [make_crop(ph.rgb, d.landmarks, res, mask_lm=np.where(o[:, None], q, d.landmarks),
+                           skin_near=q[o])[0] if o.any() else make_crop(ph.rgb, d.landmarks, res)[0]
+                 for ph, d, o, q in zip(photos, dets, off, fitted)]
         t2 = time.perf_counter()
         fit = refine(model, uvs, crops, [d.landmarks for d in dets], init, res=res, iters=iters, spp=spp,
                      offsets=offsets, progress=bar.update, seed=seed, share_expression=same_expression and P > 1,
-                     frozen_expr=frozen, **{"slide_contour": slide_contour, **(refine_kw or {})})
+                     frozen_expr=frozen, point_weights=point_weights,
+                     **{"slide_contour": slide_contour, **(refine_kw or {})})
         t_ph = time.perf_counter() - t2
     finally:
         bar.close()
@@ -172,14 +188,16 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      for p in range(P)],
         "metrics": {"landmark_fit": {"rms_px": init.rms_px.tolist(), "rms_pct_eye": (100 * init.rms_eye).tolist()},
                     "photometric": fit.metrics, "loss_first_last": [fit.history[0], fit.history[-1]]
-                    if fit.history else []},
+                    if fit.history else [],
+                    # per photo: dlib's jaw-contour points left out as off the skin (check_contour)
+                    "contour_left_out": [np.flatnonzero(o).tolist() for o in off]},
         "settings": {"res": res, "iters": iters, "lm_iters": lm_iters, "spp": spp, "seed": seed,
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
                      "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
                      "same_expression": bool(same_expression), "light_first": bool(light_first),
                      "smooth_fit": bool(smooth_fit), "freeze_gaze": bool(freeze_gaze),
-                     "slide_contour": bool(slide_contour),
+                     "slide_contour": bool(slide_contour), "check_contour": bool(check_contour),
                      "landmark_fit": {"w_exp": EXPRESSION_PRIOR, **(lm_kw or {})},
                      "refine_defaults": {"w_lm": LANDMARK_WEIGHT, "w_exp": EXPRESSION_PRIOR}},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph, "interior": t_in,

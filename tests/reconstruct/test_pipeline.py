@@ -12,12 +12,13 @@ pytest.importorskip("dlib", reason="the [dlib] extra is not installed")
 skimage_data = pytest.importorskip("skimage.data")
 
 
-@pytest.mark.parametrize("flag,light_first,slide", [([], True, True), (["--no-light-first"], False, True),
-                                                    (["--light-first", "--no-slide-contour"], True, False),
-                                                    (["--slide-contour"], True, True)])
-def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first, slide):
+@pytest.mark.parametrize("flag,light_first,slide,check", [([], True, True, True), (["--no-light-first"], False, True, True),
+                                                          (["--light-first", "--no-slide-contour"], True, False, True),
+                                                          (["--slide-contour", "--no-contour-check"], True, True, False)])
+def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_first, slide, check):
     """The light-first schedule is the default; --no-light-first switches it off; the sliding jaw
-    contour is the default too (both fits), --no-slide-contour fixes it to its offset vertices."""
+    contour is the default too (both fits), --no-slide-contour fixes it to its offset vertices; the
+    off-skin contour check is on by default (nothing flagged on this photo), --no-contour-check off."""
     from PIL import Image
 
     from mi_lego.cli import main
@@ -33,6 +34,7 @@ def test_cli_reconstruct_records_the_schedule(tmp_path, capsys, flag, light_firs
     assert rec["settings"]["light_first"] is light_first and rec["settings"]["iters"] == 4
     assert rec["settings"]["refine"] == (LIGHT_FIRST if light_first else {})
     assert rec["settings"]["slide_contour"] is slide
+    assert rec["settings"]["check_contour"] is check and rec["metrics"]["contour_left_out"] == [[]]
     assert all((out / f).is_file() for f in rec["files"])
 
 
