@@ -21,7 +21,7 @@ LANDMARK_FILE = "shape_predictor_68_face_landmarks.dat"
 #: it lies further than this (Mahalanobis units, chromaticity) from the skin around the nose tip.
 #: Chosen on the tuning faces (identity seeds 8100 and 8200, docs/reconstruct.md): dlib's points on
 #: the face measured at most 5.1 there, the five it put on a background bar 19-26 (and 9.9 for the
-#: one beside them); the portraits at most 3.1.
+#: one beside them); the portraits at most 3.1. Only runs of two or more neighbouring points count.
 OFF_SKIN = 8.0
 
 
@@ -43,12 +43,21 @@ def eye_distance(lm: np.ndarray) -> float:
     return float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0)))
 
 
+def contour_samples(lm: np.ndarray) -> np.ndarray:
+    """Where :func:`off_skin_contour` looks: float64 (17, 6, 2) px, six points 0.04-0.14 eye distances
+    from each jaw-contour point of ``lm`` (68, 2) px toward the centroid of the nose (27-35)."""
+    d = lm[27:36].mean(0) - lm[:17]
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return lm[:17, None] + np.linspace(0.04, 0.14, 6)[None, :, None] * eye_distance(lm) * d[:, None]
+
+
 def off_skin_contour(rgb: np.ndarray, lm: np.ndarray, threshold: float = OFF_SKIN) -> np.ndarray:
     """Bool (68,): the jaw-contour points (0-16) of ``lm`` float (68, 2) px on ``rgb`` uint8 (H, W, 3)
     sRGB whose inside is not skin: the median chromaticity distance of six samples 0.04-0.14 eye
     distances from the point toward the nose (points 27-35) exceeds ``threshold`` Mahalanobis units
-    of the chromaticity within 0.5 eye distances of the nose tip (point 30). A point dlib put on a
-    background edge has background inside it; one on the face's outline has skin."""
+    of the chromaticity within 0.5 eye distances of the nose tip (point 30), and so does a
+    neighbour (0-16 in order). A point dlib put on a background edge has background inside it; one
+    on the face's outline has skin."""
     from .photometric import chromaticity, skin_distance2, srgb_to_linear
 
     H, W = rgb.shape[:2]
@@ -56,18 +65,17 @@ def off_skin_contour(rgb: np.ndarray, lm: np.ndarray, threshold: float = OFF_SKI
     eye = eye_distance(lm)
     yy, xx = np.mgrid[:H, :W]
     ref = chroma[(xx - lm[30, 0]) ** 2 + (yy - lm[30, 1]) ** 2 < (0.5 * eye) ** 2]
-    centre = lm[27:36].mean(0)
-    pts = []
-    for i in range(17):
-        d = centre - lm[i]
-        pts.append(lm[i] + np.linspace(0.04, 0.14, 6)[:, None] * eye * d / max(np.linalg.norm(d), 1e-9))
-    pts = np.stack(pts)  # (17, 6, 2)
+    pts = contour_samples(lm)
     x = np.clip(np.rint(pts[..., 0]).astype(int), 0, W - 1)
     y = np.clip(np.rint(pts[..., 1]).astype(int), 0, H - 1)
     m2 = skin_distance2(chroma[y, x], ref)
     out = np.zeros(68, bool)
-    if m2 is not None:
-        out[:17] = np.median(np.sqrt(m2), axis=1) > threshold
+    if m2 is None:
+        return out
+    hit = np.median(np.sqrt(m2), axis=1) > threshold
+    # only runs of neighbours: a background edge takes several points along; a lone point scoring
+    # high is more often a coloured patch of the face itself (training faces, docs/reconstruct.md)
+    out[:17] = hit & (np.r_[False, hit[:-1]] | np.r_[hit[1:], False])
     return out
 
 

@@ -112,10 +112,6 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
         iters = (LIGHT_FIRST_ITERS if P == 1 else LIGHT_FIRST_ITERS_MULTI) if light_first else DEFAULT_ITERS
     offsets = landmark_offsets() if lm_offsets else None
     off = [off_skin_contour(ph.rgb, d.landmarks) if check_contour else np.zeros(68, bool) for ph, d in zip(photos, dets)]
-    for ph, o in zip(photos, off):
-        if o.any():
-            ph.notes.append(f"dlib's jaw-contour points {', '.join(map(str, np.flatnonzero(o)))} lie off the skin "
-                            "(a background edge?): left out of the fit")
     point_weights = [(~o).astype(np.float64) for o in off] if any(o.any() for o in off) else None
     bar = tqdm(total=lm_iters + iters + int(refine_kw.get("polish_iters", 0)), desc="reconstruct", unit="it", disable=not progress, leave=False)
     try:
@@ -146,7 +142,11 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     t3 = time.perf_counter()
     inner, inner_record, renders = fit_interior(model, uvs, fit, crops, res, spp=32)
     t_in = time.perf_counter() - t3
-    notes = {str(ph.path): list(ph.notes) for ph in photos}
+    # the caller's Photo objects stay as they were (photos_dets may be reused)
+    notes = {str(ph.path): list(ph.notes) + ([f"dlib's jaw-contour points {', '.join(map(str, np.flatnonzero(o)))} "
+                                              "lie off the skin (a background edge?): left out of the fit"]
+                                             if o.any() else [])
+             for ph, o in zip(photos, off)}
     write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
     write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
     write_albedo(out / "albedo.png", fit.albedo)

@@ -39,7 +39,8 @@ def _pushed_out(lm: np.ndarray, idx, frac: float) -> np.ndarray:
 
 def test_off_skin_contour_flags_points_on_the_background(photo):
     """The true points have skin inside them: nothing flagged. Five contour points pushed 0.3 eye
-    distances out onto the background are flagged, and only they."""
+    distances out onto the background are flagged, and only they; so are two neighbours, but not
+    one point alone."""
     from mi_lego.reconstruct.detect import off_skin_contour
 
     _, shot = photo
@@ -47,6 +48,9 @@ def test_off_skin_contour_flags_points_on_the_background(photo):
     assert not off_skin_contour(shot.rgb, lm).any()
     moved = _pushed_out(lm, range(11, 16), 0.3)
     np.testing.assert_array_equal(np.flatnonzero(off_skin_contour(shot.rgb, moved)), np.arange(11, 16))
+    # one point alone on the background is not flagged: only runs of neighbours count
+    assert not off_skin_contour(shot.rgb, _pushed_out(lm, [13], 0.3)).any()
+    np.testing.assert_array_equal(np.flatnonzero(off_skin_contour(shot.rgb, _pushed_out(lm, [12, 13], 0.3))), [12, 13])
     # a greyscale photo: no chromaticity to tell skin from background, and nothing is flagged
     grey = np.repeat(shot.rgb.mean(-1, keepdims=True).astype(np.uint8), 3, -1)
     assert not off_skin_contour(grey, moved).any()
@@ -127,3 +131,4 @@ def test_reconstruct_leaves_off_skin_points_out(photo, tmp_path, check):
     assert rec["metrics"]["contour_left_out"] == ([[11, 12, 13, 14, 15]] if check else [[]])
     assert rec["settings"]["check_contour"] is check
     assert any("11, 12, 13, 14, 15" in n for n in rec["notes"][str(path)]) is check
+    assert ph.notes == []  # the record has the note; the caller's photo is left as it was
