@@ -154,8 +154,10 @@ def skin_mask(linear: np.ndarray, mask: np.ndarray, lm_crop: np.ndarray, near: n
     distances of the nose tip (``lm_crop`` (68, 2) crop px, point 30)."""
     from scipy import ndimage
 
+    from .detect import eye_distance
+
     chroma = chromaticity(linear)
-    eye = np.linalg.norm(lm_crop[36:42].mean(0) - lm_crop[42:48].mean(0))
+    eye = eye_distance(lm_crop)
     yy, xx = np.mgrid[:mask.shape[0], :mask.shape[1]]
     m2 = skin_distance2(chroma, chroma[mask & ((xx - lm_crop[30, 0]) ** 2 + (yy - lm_crop[30, 1]) ** 2 < (0.8 * eye) ** 2)])
     if m2 is None:
