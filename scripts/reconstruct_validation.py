@@ -34,6 +34,11 @@ Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_va
 results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
 reuse the rendered photos between runs).
+
+`--oracle-albedo true|blur|tone` is a diagnostic, not a method: the photometric fit starts from the
+case's true albedo (or that albedo blurred by 6 texels, or its median skin tone everywhere) and
+holds it (``refine(albedo0=..., lr_tex=0)``), which says how much of the landmark and vertex error
+the albedo / geometry ambiguity of one photo costs (docs/reconstruct.md, "What limits the landmarks").
 """
 
 from __future__ import annotations
@@ -190,6 +195,20 @@ def _save_photos(path: Path, truths) -> None:
     tmp.replace(path)
 
 
+def oracle_albedo(alb: np.ndarray, kind: str) -> np.ndarray:
+    """The albedo (H, W, 3) linear that ``--oracle-albedo kind`` gives the fit: the truth ``alb``,
+    it blurred by 6 texels, or its face tile's median colour everywhere."""
+    from scipy.ndimage import gaussian_filter
+
+    if kind == "true":
+        return alb.copy()
+    if kind == "blur":
+        return gaussian_filter(alb, (6, 6, 0)).astype(np.float32)
+    if kind == "tone":
+        return np.broadcast_to(np.median(alb[:, : alb.shape[1] // 2].reshape(-1, 3), 0), alb.shape).astype(np.float32)
+    raise ValueError(f"oracle albedo: true, blur or tone, not {kind!r}")
+
+
 def load_cached_photos(path: Path):
     """The SynthPhoto truths of one case, from a ``--photo-cache`` file (:func:`photo_cache_path`)."""
     from mi_lego.reconstruct.synth import SynthPhoto
@@ -254,6 +273,9 @@ def main() -> int:
     ap.add_argument("--seed-identity", type=int, default=8000,
                     help="faces (identity seed; expressions seed + 1, albedo seed + k): 8000 is the validation "
                          "set, use other seeds to tune")
+    ap.add_argument("--oracle-albedo", choices=("true", "blur", "tone"),
+                    help="diagnostic: the fit starts from the true albedo (true), it blurred by 6 texels (blur) or "
+                         "its median tone (tone), and holds it")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
@@ -298,6 +320,8 @@ def main() -> int:
             # reconstruct's own arguments among the tuning keys
             own = {k: kw.pop(k) for k in ("spp", "lm_iters", "freeze_gaze", "slide_contour", "check_contour") if k in kw}
             lm_kw = {k[3:]: kw.pop(k) for k in list(kw) if k.startswith("lm_")}  # fit_landmarks' own
+            if args.oracle_albedo:
+                kw.update(albedo0=oracle_albedo(alb, args.oracle_albedo), lr_tex=0.0)
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, lm_kw=lm_kw, same_camera=c.get("same", False),
@@ -381,6 +405,7 @@ def main() -> int:
            "time_s": time.perf_counter() - t_all, "versions": package_versions(), "machine": machine_info(),
            "settings": {"iters": args.iters, "res": rows_res(rows), "smooth_fit": bool(args.smooth_fit), "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
+                        "oracle_albedo": args.oracle_albedo,
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
@@ -442,6 +467,8 @@ def markdown(rec) -> str:
          f"{'on' if rec['settings'].get('landmark_offsets') else 'off'}; light-first schedule "
          f"{'on (the default)' if rec['settings'].get('light_first') else 'off (`--no-light-first`)'}"
          f"{'; smooth fit on (`--smooth-fit`: gauge, smoother albedo, polish)' if rec['settings'].get('smooth_fit') else ''}"
+         + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
+            if rec["settings"].get("oracle_albedo") else "")
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, gaze "
             f"{'held at 0' if d['freeze_gaze'] else 'fitted'}"
             + (f", jaw contour {'sliding' if d['slide_contour'] else 'on fixed vertices'}" if "slide_contour" in d else "")

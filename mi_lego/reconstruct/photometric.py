@@ -354,7 +354,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, polish_iters: int = 0, polish_smooth: float = 20.0,
-           frozen_expr=(), slide_contour: bool = False, point_weights=None, progress=None, seed: int = 0) -> PhotoFit:
+           frozen_expr=(), slide_contour: bool = False, point_weights=None, albedo0: np.ndarray | None = None,
+           progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -382,7 +383,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
     landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`);
     ``point_weights``: None, or P arrays (68,) multiplying the landmark term's weights per photo (as in
-    :func:`.landmark_fit.fit_landmarks`).
+    :func:`.landmark_fit.fit_landmarks`). ``albedo0``: float (*TEX_SHAPE, 3) linear albedo to start from
+    (None: the photos' mean skin colour); with ``lr_tex=0`` it is held (the validation's oracle).
     :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
     search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
     and validation faces and the portraits in docs/reconstruct.md."""
@@ -423,9 +425,13 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             base.append(crops[p].image[crops[p].mask].mean(0))
             scenes[p].set_sun(sun_dirs[p])
     mean_col = np.mean(base, 0)
-    # initial albedo: the mean skin colour of the photos under a unit-ish shading guess
-    albedo0 = np.clip(mean_col / 0.9, 0.02, 0.98)
-    tex = torch.tensor(np.broadcast_to(albedo0, TEX_SHAPE + (3,)).copy(), dtype=torch.float32, requires_grad=True)
+    if albedo0 is None:  # the mean skin colour of the photos under a unit-ish shading guess
+        tex0 = np.broadcast_to(np.clip(mean_col / 0.9, 0.02, 0.98), TEX_SHAPE + (3,))
+    else:
+        tex0 = np.asarray(albedo0, dtype=np.float32)
+        if tex0.shape != TEX_SHAPE + (3,) or not np.isfinite(tex0).all():
+            raise ValueError(f"refine: albedo0 must be a finite {TEX_SHAPE + (3,)} array, got shape {tex0.shape}")
+    tex = torch.tensor(np.array(tex0, dtype=np.float32), dtype=torch.float32, requires_grad=True)
     amb = torch.full((P, 3), float(ambient0), requires_grad=True)
     sun = torch.full((P, 3), float(sun0), requires_grad=True)
 
@@ -588,10 +594,14 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             mse = float((e ** 2).mean())
             uvl = project(lm_cam(verts[p], p), torch.tensor(init.cameras[p].f), init.cameras[p].cx,
                           init.cameras[p].cy).numpy()
-            lm_rms = float(np.sqrt(((uvl - lm_full[p]) ** 2).sum(1).mean()))
+            # over the points the fit used (the contour check's left-out points are off the face:
+            # measured against them the fit would read as worse the better it ignores them)
+            used = np.ones(68, bool) if point_weights is None else np.asarray(point_weights[p]) > 0
+            lm_rms = float(np.sqrt(((uvl - lm_full[p]) ** 2).sum(1)[used].mean()))
             metrics.append({"psnr_mask_db": float(10 * np.log10(1.0 / max(mse, 1e-12))),
                             "mae_mask_srgb": float(np.abs(e).mean()), "landmark_rms_px": lm_rms,
-                            "landmark_rms_pct_eye": 100 * lm_rms / eyes[p], "mask_pixels": int(m.sum())})
+                            "landmark_rms_pct_eye": 100 * lm_rms / eyes[p], "landmark_points": int(used.sum()),
+                            "mask_pixels": int(m.sum())})
     cams = [Camera(rvec[p].detach().double().numpy(), tvec[p].detach().double().numpy(), init.cameras[p].f,
                    init.cameras[p].cx, init.cameras[p].cy, init.cameras[p].size) for p in range(P)]
     return PhotoFit(ident.detach().numpy().copy(), expr.detach().expand(P, -1).numpy().copy(), cams,

@@ -194,7 +194,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
         "settings": {"res": res, "iters": iters, "lm_iters": lm_iters, "spp": spp, "seed": seed,
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),
-                     "refine": dict(refine_kw or {}), "same_camera": bool(same_camera),
+                     "refine": {k: (f"array {v.shape}" if isinstance(v, np.ndarray) else v) for k, v in (refine_kw or {}).items()}, "same_camera": bool(same_camera),
                      "same_expression": bool(same_expression), "light_first": bool(light_first),
                      "smooth_fit": bool(smooth_fit), "freeze_gaze": bool(freeze_gaze),
                      "slide_contour": bool(slide_contour), "check_contour": bool(check_contour),

@@ -130,5 +130,7 @@ def test_reconstruct_leaves_off_skin_points_out(photo, tmp_path, check):
                       res=32, iters=2, lm_iters=10, spp=1, **kw)
     assert rec["metrics"]["contour_left_out"] == ([[11, 12, 13, 14, 15]] if check else [[]])
     assert rec["settings"]["check_contour"] is check
+    # the fit's landmark RMS is over the points it used
+    assert rec["metrics"]["photometric"][0]["landmark_points"] == (63 if check else 68)
     assert any("11, 12, 13, 14, 15" in n for n in rec["notes"][str(path)]) is check
     assert ph.notes == []  # the record has the note; the caller's photo is left as it was

@@ -481,6 +481,31 @@ def test_albedo_polish_runs_after_the_fit(setup):
     assert gain > 1.0, gain
 
 
+def test_refine_starts_from_a_given_albedo_and_can_hold_it(setup):
+    """``refine(albedo0=A, lr_tex=0)`` (the validation's albedo oracle) keeps A bit for bit while
+    the shape, pose and light move; a free fit starts there; a wrong shape or NaN is one clear error."""
+    from mi_lego.reconstruct.photometric import TEX_SHAPE, make_crop, refine
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    alb = procedural_albedo(m, s, 6)
+    ident = m.sample_identity(1, 8005)[0].numpy()
+    shot = render_photo({}, m, s, alb, ident, np.zeros(m.n_expression, np.float32), size=160, spp=2, seed=0)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(160, 160)], iters=40)
+    crop = make_crop(shot.rgb, lm, 32)[0]
+    kw = dict(res=32, iters=3, spp=1)
+    held = refine(m, s, [crop], [lm], init, albedo0=alb, lr_tex=0.0, **kw)
+    np.testing.assert_array_equal(held.albedo, alb)
+    assert not np.allclose(held.identity, init.identity)  # the shape still moved
+    free = refine(m, s, [crop], [lm], init, albedo0=alb, **kw)
+    step = np.abs(free.albedo - alb).max()
+    assert 0 < step < 0.2, step  # three Adam steps of 0.03 from A, not from the mean skin colour
+    for bad in (alb[:64], np.full(TEX_SHAPE + (3,), np.nan, np.float32)):
+        with pytest.raises(ValueError, match="albedo0"):
+            refine(m, s, [crop], [lm], init, albedo0=bad, **kw)
+
+
 def test_scene_fused_backward_matches_mitsubas(setup, monkeypatch):
     """PhotoScene's backward goes through the renderer's fused adjoint: texture, ambient and sun
     gradients equal those of Mitsuba's own ``render_backward`` (same continuous samples); the
