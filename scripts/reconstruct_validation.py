@@ -63,7 +63,7 @@ from mi_lego.face import FaceModel  # noqa: E402
 from mi_lego.io import atomic_write_text, machine_info, package_versions  # noqa: E402
 from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E402
 from mi_lego.reconstruct.landmark_fit import EXPRESSION_PRIOR, project, rodrigues, to_camera  # noqa: E402
-from mi_lego.reconstruct.photometric import (DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
+from mi_lego.reconstruct.photometric import (ALBEDO_SYMMETRY, DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
                                               linear_to_srgb, srgb_to_linear)
 from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
@@ -413,6 +413,7 @@ def main() -> int:
                         "light_first_schedule": dict(LIGHT_FIRST) if args.light_first else None,
                         # the library defaults these runs used (refine_kw overrides them)
                         "defaults": {"expression_prior": EXPRESSION_PRIOR, "landmark_weight": LANDMARK_WEIGHT,
+                                     "albedo_symmetry": ALBEDO_SYMMETRY,
                                      **{k: inspect.signature(reconstruct).parameters[k].default
                                         for k in ("freeze_gaze", "slide_contour", "check_contour")}}}}
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
@@ -469,7 +470,9 @@ def markdown(rec) -> str:
          f"{'; smooth fit on (`--smooth-fit`: gauge, smoother albedo, polish)' if rec['settings'].get('smooth_fit') else ''}"
          + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
             if rec["settings"].get("oracle_albedo") else "")
-         + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, gaze "
+         + (f"; `--refine-kw {json.dumps(rec['settings']['refine_kw'])}`" if rec["settings"].get("refine_kw") else "")
+         + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, "
+            + (f"albedo symmetry {d['albedo_symmetry']:g}, " if "albedo_symmetry" in d else "") + "gaze "
             f"{'held at 0' if d['freeze_gaze'] else 'fitted'}"
             + (f", jaw contour {'sliding' if d['slide_contour'] else 'on fixed vertices'}" if "slide_contour" in d else "")
             + (f", off-skin contour points {'left out' if d['check_contour'] else 'kept'}" if "check_contour" in d else "")

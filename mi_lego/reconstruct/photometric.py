@@ -65,6 +65,12 @@ LANDMARK_WEIGHT = 0.05
 #: (tuning faces: landmarks 2.25 -> 1.86 % of the eye distance, vertex 0.377 -> 0.350 %, relit
 #: after one gain 29.3 -> 29.4 dB but raw 27.2 -> 26.4 dB; docs/reconstruct.md, "360 iterations").
 DEFAULT_ITERS, LIGHT_FIRST_ITERS, LIGHT_FIRST_ITERS_MULTI = 60, 360, 240
+#: Weight of the albedo's left-right symmetry in the fit (the face tile is mirror-symmetric in u).
+#: 0.5 until 25 December; 100 pins the albedo's brows and lips to both sides of the mesh at once,
+#: which one photo otherwise leaves free to follow the fitted shape: tuning faces (identity seed
+#: 8100) landmarks 1.80 -> 1.56 % of the eye distance, vertex error 0.36 -> 0.35 % (docs/reconstruct.md,
+#: "The albedo's symmetry").
+ALBEDO_SYMMETRY = 100.0
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -349,7 +355,7 @@ class PhotoFit:
 
 def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
            iters: int = DEFAULT_ITERS, spp: int = 8, w_lm: float = LANDMARK_WEIGHT, w_id: float = 2e-3, w_exp: float | None = None,
-           w_smooth: float = 20.0, w_sym: float = 0.5, w_mean: float = 0.02, lr_tex: float = 0.03,
+           w_smooth: float = 20.0, w_sym: float = ALBEDO_SYMMETRY, w_mean: float = 0.02, lr_tex: float = 0.03,
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,

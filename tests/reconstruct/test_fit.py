@@ -506,6 +506,32 @@ def test_refine_starts_from_a_given_albedo_and_can_hold_it(setup):
             refine(m, s, [crop], [lm], init, albedo0=bad, **kw)
 
 
+def test_default_albedo_symmetry_keeps_the_face_tile_mirror_symmetric(setup):
+    """The default symmetry weight (:data:`.photometric.ALBEDO_SYMMETRY`) keeps the face tile's
+    albedo far nearer its mirror image than the old 0.5 under a light from one side (whose shading
+    a free albedo takes up on one side only)."""
+    from mi_lego.reconstruct.photometric import ALBEDO_SYMMETRY, TEX_SHAPE, make_crop, refine
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    ident = m.sample_identity(1, 8005)[0].numpy()
+    shot = render_photo({}, m, s, procedural_albedo(m, s, 6), ident, np.zeros(m.n_expression, np.float32),
+                        size=160, spp=2, seed=0, sun_dir=(0.9, -0.2, -0.4))
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(160, 160)], iters=40)
+    crop = make_crop(shot.rgb, lm, 40)[0]
+    kw = dict(res=40, iters=12, spp=1, lr_tex=0.05)
+
+    def asymmetry(fit):
+        face = fit.albedo[:, : TEX_SHAPE[1] // 2]
+        return float(np.abs(face - face[:, ::-1]).mean())
+
+    strong, weak = asymmetry(refine(m, s, [crop], [lm], init, **kw)), asymmetry(refine(m, s, [crop], [lm], init,
+                                                                                          w_sym=0.5, **kw))
+    print(f"face-tile asymmetry: symmetry {ALBEDO_SYMMETRY:g} {strong:.4f}, 0.5 {weak:.4f}")
+    assert ALBEDO_SYMMETRY >= 50 and strong < 0.5 * weak, (strong, weak)
+
+
 def test_scene_fused_backward_matches_mitsubas(setup, monkeypatch):
     """PhotoScene's backward goes through the renderer's fused adjoint: texture, ambient and sun
     gradients equal those of Mitsuba's own ``render_backward`` (same continuous samples); the
