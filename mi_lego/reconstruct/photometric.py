@@ -42,7 +42,13 @@ TEX_SHAPE = (128, 256)
 #: light scale is held from just after the warm-up (``gauge`` 0.34) where the warm-up left it: the
 #: longer fit otherwise drifts the albedo darker and the light brighter (held-out relit PSNR 27.5 ->
 #: 26.9 dB at 180 iterations; 27.8 with the gauge; docs/reconstruct.md, "Longer fits").
-LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34}
+#: Since 25 December the fit ends with 20 steps of the albedo alone (shape, pose and light held) at the
+#: old, weak symmetry 0.5: the fit's strong symmetry (:data:`ALBEDO_SYMMETRY`) cannot hold what is
+#: one-sided in a real photo (astronaut: photo PSNR on the skin mask 28.9 dB without the polish, 30.5
+#: with it; ID[dlib] 0.485 -> 0.475; Grace Hopper 0.373 -> 0.347), and the tuning faces' relit PSNR
+#: did not move beyond noise (29.71 -> 29.66 dB after one gain).
+LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34,
+               "polish_iters": 20, "polish_sym": 0.5}
 #: ``reconstruct(smooth_fit=True)`` / ``--smooth-fit`` (22 December; opt-in): on top of the light-first
 #: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
 #: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
@@ -360,6 +366,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, polish_iters: int = 0, polish_smooth: float = 20.0,
+           polish_sym: float | None = None,
            frozen_expr=(), slide_contour: bool = False, point_weights=None, albedo0: np.ndarray | None = None,
            progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
@@ -384,7 +391,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     channel's mean ambient at the value it has then (the scale and colour balance that the
     light-first warm-up found; each channel has its own albedo / light scale). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
     and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
-    suits the light and the shape, and the polish gives back the photo's detail (0: none).
+    suits the light and the shape, and the polish gives back the photo's detail (0: none);
+    ``polish_sym``: the polish's symmetry weight (None: ``w_sym``).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
     expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
     landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`);
@@ -470,12 +478,12 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     light_group = opt.param_groups[1]  # its step changes after the warm-up
     W2 = TEX_SHAPE[1] // 2
 
-    def albedo_reg(ws: float) -> torch.Tensor:
-        """Smoothness (weight ``ws``), left-right symmetry and pull to the mean colour of ``tex``."""
+    def albedo_reg(ws: float, wsym: float = w_sym) -> torch.Tensor:
+        """Smoothness (weight ``ws``), left-right symmetry (``wsym``) and pull to the mean colour of ``tex``."""
         dx = tex[:, 1:] - tex[:, :-1]
         dy = tex[1:] - tex[:-1]
         face_tile = tex[:, :W2]
-        return (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + w_sym * ((face_tile - face_tile.flip(1)) ** 2).mean()
+        return (ws * ((dx ** 2).mean() + (dy ** 2).mean()) + wsym * ((face_tile - face_tile.flip(1)) ** 2).mean()
                 + w_mean * ((tex - tex.mean((0, 1))) ** 2).mean())
 
     search_its = {int(a * iters) for a in np.atleast_1d(dir_search_at) if a > 0}
@@ -574,7 +582,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         opt_tex = torch.optim.Adam([tex], lr=lr_tex)
         for it in range(polish_iters):
             opt_tex.zero_grad()
-            total = albedo_reg(polish_smooth)
+            total = albedo_reg(polish_smooth, w_sym if polish_sym is None else polish_sym)
             for p in range(P):
                 vc, n = fixed[p]
                 img = scenes[p].render(vc[src], n[src], tex.clamp(0.0, 1.0), *light[p],

@@ -526,10 +526,15 @@ def test_default_albedo_symmetry_keeps_the_face_tile_mirror_symmetric(setup):
         face = fit.albedo[:, : TEX_SHAPE[1] // 2]
         return float(np.abs(face - face[:, ::-1]).mean())
 
-    strong, weak = asymmetry(refine(m, s, [crop], [lm], init, **kw)), asymmetry(refine(m, s, [crop], [lm], init,
-                                                                                          w_sym=0.5, **kw))
+    fit = refine(m, s, [crop], [lm], init, **kw)
+    strong, weak = asymmetry(fit), asymmetry(refine(m, s, [crop], [lm], init, w_sym=0.5, **kw))
     print(f"face-tile asymmetry: symmetry {ALBEDO_SYMMETRY:g} {strong:.4f}, 0.5 {weak:.4f}")
     assert ALBEDO_SYMMETRY >= 50 and strong < 0.5 * weak, (strong, weak)
+    # the light-first schedule's polish (weak symmetry, shape held) gives the one-sided part back
+    polished = refine(m, s, [crop], [lm], init, polish_iters=8, polish_sym=0.5, **kw)
+    gain = polished.metrics[0]["psnr_mask_db"] - fit.metrics[0]["psnr_mask_db"]
+    print(f"polish: asymmetry {asymmetry(polished):.4f}, photo PSNR +{gain:.2f} dB")
+    assert asymmetry(polished) > 1.2 * strong and gain > 0.1, (asymmetry(polished), gain)
 
 
 def test_scene_fused_backward_matches_mitsubas(setup, monkeypatch):
