@@ -407,6 +407,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
 
     if w_exp is None:
         w_exp = EXPRESSION_PRIOR
+    if albedo0 is not None:  # checked before any scene is built
+        albedo0 = np.asarray(albedo0, dtype=np.float32)
+        if albedo0.shape != TEX_SHAPE + (3,) or not np.isfinite(albedo0).all():
+            raise ValueError(f"refine: albedo0 must be a finite {TEX_SHAPE + (3,)} array, got shape {albedo0.shape}")
     P = len(crops)
     src = torch.as_tensor(uvsplit.source)
     faces_t = model.faces
@@ -439,12 +443,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             base.append(crops[p].image[crops[p].mask].mean(0))
             scenes[p].set_sun(sun_dirs[p])
     mean_col = np.mean(base, 0)
-    if albedo0 is None:  # the mean skin colour of the photos under a unit-ish shading guess
-        tex0 = np.broadcast_to(np.clip(mean_col / 0.9, 0.02, 0.98), TEX_SHAPE + (3,))
-    else:
-        tex0 = np.asarray(albedo0, dtype=np.float32)
-        if tex0.shape != TEX_SHAPE + (3,) or not np.isfinite(tex0).all():
-            raise ValueError(f"refine: albedo0 must be a finite {TEX_SHAPE + (3,)} array, got shape {tex0.shape}")
+    # the mean skin colour of the photos under a unit-ish shading guess, unless an albedo is given
+    tex0 = np.broadcast_to(np.clip(mean_col / 0.9, 0.02, 0.98), TEX_SHAPE + (3,)) if albedo0 is None else albedo0
     tex = torch.tensor(np.array(tex0, dtype=np.float32), dtype=torch.float32, requires_grad=True)
     amb = torch.full((P, 3), float(ambient0), requires_grad=True)
     sun = torch.full((P, 3), float(sun0), requires_grad=True)
