@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -23,11 +22,9 @@ import numpy as np
 
 
 def main() -> int:
-    import torch
-
     from mi_lego.export.uv import ict_uvs
     from mi_lego.face import FaceModel
-    from mi_lego.io import atomic_write_text
+    from mi_lego.io import atomic_write_text, machine_info, package_versions
     from mi_lego.reconstruct.detect import OFF_SKIN, LandmarkDetector, contour_samples, eye_distance, off_skin_contour
     from mi_lego.reconstruct.image import Photo, ReconstructError
     from mi_lego.reconstruct.landmark_offsets import TRAIN_EXPR_SEED, TRAIN_ID_SEED, TRAIN_YAWS
@@ -90,16 +87,11 @@ def main() -> int:
             "flagged": sum(len(r["flagged"]) for r in rs),
             "flagged_and_off": sum(len(set(r["off"]) & set(r["flagged"])) for r in rs),
             "photos_with_a_flag": sum(bool(r["flagged"]) for r in rs)}
-    import drjit
-    import mitsuba
-
     rec = {"script": "scripts/reconstruct_contour_check.py", "faces": args.faces, "yaws": list(TRAIN_YAWS),
            "identity_seed": TRAIN_ID_SEED, "expression_seed": TRAIN_EXPR_SEED, "threshold": OFF_SKIN,
            "points": n, "flagged_and_off": tp, "flagged_not_off": fp, "off_not_flagged": fn, "by_background": by,
            "photos": rows, "time_s": time.time() - t0,
-           "versions": {"torch": torch.__version__, "numpy": np.__version__, "mitsuba": mitsuba.__version__,
-                        "drjit": drjit.__version__},
-           "machine": {"python": platform.python_version(), "platform": platform.platform()}}
+           "versions": package_versions(), "machine": machine_info()}
     out = Path(args.out)
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
     lines = ["# The contour check on training faces (synthetic photos, known truth)", "",

@@ -60,6 +60,9 @@ def off_skin_contour(rgb: np.ndarray, lm: np.ndarray, threshold: float = OFF_SKI
     on the face's outline has skin."""
     from .photometric import chromaticity, skin_distance2, srgb_to_linear
 
+    def chroma(px: np.ndarray) -> np.ndarray:  # sRGB uint8 (..., 3+) -> chromaticity
+        return chromaticity(srgb_to_linear(np.asarray(px[..., :3], np.float64) / 255.0))
+
     H, W = rgb.shape[:2]
     eye = eye_distance(lm)
     # the skin sample: the pixels within 0.5 eye distances of the nose tip, from a window around it
@@ -69,11 +72,11 @@ def off_skin_contour(rgb: np.ndarray, lm: np.ndarray, threshold: float = OFF_SKI
     y0, y1 = max(int(np.floor(lm[30, 1] - r)), 0), min(int(np.ceil(lm[30, 1] + r)) + 1, H)
     yy, xx = np.mgrid[y0:y1, x0:x1]
     disc = (xx - lm[30, 0]) ** 2 + (yy - lm[30, 1]) ** 2 < r ** 2
-    ref = chromaticity(srgb_to_linear(np.asarray(rgb[y0:y1, x0:x1, :3], np.float64) / 255.0))[disc]
+    ref = chroma(rgb[y0:y1, x0:x1])[disc]
     pts = contour_samples(lm)
     x = np.clip(np.rint(pts[..., 0]).astype(int), 0, W - 1)
     y = np.clip(np.rint(pts[..., 1]).astype(int), 0, H - 1)
-    m2 = skin_distance2(chromaticity(srgb_to_linear(np.asarray(rgb[y, x, :3], np.float64) / 255.0)), ref)
+    m2 = skin_distance2(chroma(rgb[y, x]), ref)
     out = np.zeros(68, bool)
     if m2 is None:
         return out

@@ -45,7 +45,7 @@ TEX_SHAPE = (128, 256)
 #: Since 25 December the fit ends with 20 steps of the albedo alone (shape, pose and light held) at the
 #: old, weak symmetry 0.5: the fit's strong symmetry (:data:`ALBEDO_SYMMETRY`) cannot hold what is
 #: one-sided in a real photo (astronaut: photo PSNR on the skin mask 28.9 dB without the polish, 30.5
-#: with it; ID[dlib] 0.485 -> 0.475; Grace Hopper 0.373 -> 0.347), and the tuning faces' relit PSNR
+#: with it; ID[dlib] 0.485 -> 0.475-0.478; Grace Hopper 0.373 -> 0.347-0.355), and the tuning faces' relit PSNR
 #: did not move beyond noise (29.71 -> 29.66 dB after one gain).
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34,
                "polish_iters": 20, "polish_sym": 0.5}
