@@ -2,7 +2,9 @@
 """Benchmark the photometric fit's step (`mi-lego reconstruct`'s refinement): seconds per step with
 the default `PhotoScene` (a differentiable forward leaves its positions in the scene, so a step
 rebuilds the acceleration structure once) against the baseline that writes them again in the
-backward (`scene.REUSE_POSITIONS = False`: two rebuilds per step), interleaved in one run.
+backward (`scene.REUSE_POSITIONS = False`: two rebuilds per step), and against the default run
+with one Dr.Jit and one torch thread (`reconstruct --deterministic`, `render.backend.single_threaded`:
+bit-reproducible; the record says whether its calls were bit-identical), interleaved in one run.
 
 One synthetic photo of a *training* face (identity seed 9100, face 0: never a tuning or validation
 face), 512 px; the landmark fit once; then per round one `refine` of `--iters` steps with each path,
@@ -60,25 +62,43 @@ def main(argv=None) -> int:
     crop = make_crop(shot.rgb, lm, args.res)[0]
     kw = dict(res=args.res, iters=args.iters, spp=args.spp, slide_contour=True, **LIGHT_FIRST)
 
-    paths = {"default (positions left in the scene: one rebuild per step)": True,
-             "baseline (the backward writes them again: two rebuilds per step)": False}
+    from contextlib import nullcontext
+
+    from mi_lego.render.backend import single_threaded
+
+    # name -> (positions left in the scene, one thread each)
+    paths = {"default (positions left in the scene: one rebuild per step)": (True, False),
+             "baseline (the backward writes them again: two rebuilds per step)": (False, False),
+             "deterministic (the default with one Dr.Jit and one torch thread)": (True, True)}
     refine(model, uvs, [crop], [lm], init, **{**kw, "iters": 3})  # kernel cache and allocator warm
     times = {name: [] for name in paths}
+    det_fits = []  # the deterministic path's (identity, albedo) of every round
     try:
         for r in range(args.rounds):
-            for name, reuse in paths.items():
+            for name, (reuse, det) in paths.items():
                 scene_mod.REUSE_POSITIONS = reuse
                 stamps = [time.perf_counter()]
-                refine(model, uvs, [crop], [lm], init, progress=lambda n: stamps.append(time.perf_counter()), **kw)
+                with single_threaded() if det else nullcontext():
+                    fit = refine(model, uvs, [crop], [lm], init, progress=lambda n: stamps.append(time.perf_counter()),
+                                 **kw)
+                if det:
+                    det_fits.append((fit.identity, fit.albedo))
                 # median step (the call's set-up, direction search and final renders left out)
                 times[name].append(statistics.median(np.diff(stamps[1:])))
             print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{t[-1]:.3f}" for t in times.values()) + " s/step",
                   flush=True)
     finally:
         scene_mod.REUSE_POSITIONS = True
-    dt, bt = times.values()
-    paired = [b / d for d, b in zip(dt, bt)]
-    q = statistics.quantiles(paired, n=4) if len(paired) > 1 else [paired[0]] * 3
+    dt, bt, st = times.values()
+
+    def paired_ratio(other):
+        """Median and interquartile range over the rounds of ``other`` / the default, per round."""
+        r = [o / d for d, o in zip(dt, other)]
+        q = statistics.quantiles(r, n=4) if len(r) > 1 else [r[0]] * 3
+        return {"median": statistics.median(r), "iqr": [q[0], q[2]]}
+
+    pb, ps = paired_ratio(bt), paired_ratio(st)
+    identical = all(np.array_equal(a, det_fits[0][0]) and np.array_equal(b, det_fits[0][1]) for a, b in det_fits)
     rec = {"script": "scripts/bench_reconstruct.py",
            "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "config": {"rounds": args.rounds, "iters_per_call": args.iters, "res": args.res, "spp": args.spp,
@@ -87,7 +107,8 @@ def main(argv=None) -> int:
            "machine": machine_info(), "versions": package_versions(),
            "seconds_per_step": {n: t for n, t in times.items()},
            "steady_s_per_step": {n: statistics.median(t) for n, t in times.items()},
-           "paired_baseline_over_default": {"median": statistics.median(paired), "iqr": [q[0], q[2]]}}
+           "paired_baseline_over_default": pb, "paired_deterministic_over_default": ps,
+           "deterministic_calls_bit_identical": bool(identical), "deterministic_calls": len(det_fits)}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out.with_suffix(".json"), json.dumps(rec, indent=1))
@@ -99,8 +120,11 @@ def main(argv=None) -> int:
           "| path | steady s / step | per round |", "|---|---|---|"]
     for n, t in times.items():
         md.append(f"| {n} | {statistics.median(t):.3f} | {', '.join(f'{x:.3f}' for x in t)} |")
-    md += ["", f"Baseline / default, paired over the rounds: **{statistics.median(paired):.2f}x** "
-               f"(IQR {q[0]:.2f}-{q[2]:.2f}).", ""]
+    md += ["", f"Baseline / default, paired over the rounds: **{pb['median']:.2f}x** "
+               f"(IQR {pb['iqr'][0]:.2f}-{pb['iqr'][1]:.2f}).",
+           f"Deterministic / default, paired over the rounds: **{ps['median']:.2f}x** "
+           f"(IQR {ps['iqr'][0]:.2f}-{ps['iqr'][1]:.2f}); its {len(det_fits)} calls' identity and albedo "
+           f"{'bit-identical' if identical else 'NOT bit-identical'}.", ""]
     atomic_write_text(out.with_suffix(".md"), "\n".join(md))
     print("\n".join(md))
     return 0

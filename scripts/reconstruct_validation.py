@@ -276,6 +276,9 @@ def main() -> int:
     ap.add_argument("--oracle-albedo", choices=("true", "blur", "tone"),
                     help="diagnostic: the fit starts from the true albedo (true), it blurred by 6 texels (blur) or "
                          "its median tone (tone), and holds it")
+    ap.add_argument("--deterministic", action="store_true",
+                    help="reconstruct(deterministic=True): one Dr.Jit and one torch thread, so that a rerun "
+                         "gives the same numbers (times aside)")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
@@ -325,7 +328,8 @@ def main() -> int:
             rec = reconstruct(paths, out, iters=args.iters if len(paths) == 1 else args.iters_multi,
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, lm_kw=lm_kw, same_camera=c.get("same", False),
-                              same_expression=c.get("same", False), light_first=args.light_first)
+                              same_expression=c.get("same", False), light_first=args.light_first,
+                              deterministic=args.deterministic)
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
             rows.append(row)
@@ -405,7 +409,7 @@ def main() -> int:
            "time_s": time.perf_counter() - t_all, "versions": package_versions(), "machine": machine_info(),
            "settings": {"iters": args.iters, "res": rows_res(rows), "smooth_fit": bool(args.smooth_fit), "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
-                        "oracle_albedo": args.oracle_albedo,
+                        "oracle_albedo": args.oracle_albedo, "deterministic": bool(args.deterministic),
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
@@ -471,6 +475,8 @@ def markdown(rec) -> str:
          + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
             if rec["settings"].get("oracle_albedo") else "")
          + (f"; `--refine-kw {json.dumps(rec['settings']['refine_kw'])}`" if rec["settings"].get("refine_kw") else "")
+         + ("; `--deterministic` (one Dr.Jit and one torch thread: a rerun gives the same numbers)"
+            if rec["settings"].get("deterministic") else "")
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, "
             + (f"albedo symmetry {d['albedo_symmetry']:g}, " if "albedo_symmetry" in d else "") + "gaze "
             f"{'held at 0' if d['freeze_gaze'] else 'fitted'}"

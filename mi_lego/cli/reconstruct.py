@@ -39,6 +39,10 @@ def register(sub) -> None:
                         "edge) and keep the background there out of the skin mask (the default since 24 December); "
                         "--no-contour-check: use every point")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--deterministic", action="store_true",
+                   help="one Dr.Jit and one torch thread: the same photos and flags give the same output bytes "
+                        "on every run (each fitting step about 1.3x slower on 2 cores; by default two runs differ within the "
+                        "run-to-run spread)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -55,7 +59,7 @@ def run(args) -> int:
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
                     same_expression=args.same_expression, light_first=args.light_first,
                     smooth_fit=args.smooth_fit, slide_contour=args.slide_contour,
-                    check_contour=args.contour_check)
+                    check_contour=args.contour_check, deterministic=args.deterministic)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

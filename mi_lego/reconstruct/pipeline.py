@@ -23,6 +23,7 @@ Every photo is read and its face found before anything is written: a bad input w
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path, atomic_write_text
+from ..render.backend import single_threaded
 from .detect import MIN_EYE_PX, Detection, LandmarkDetector, off_skin_contour
 from .image import Photo, ReconstructError, load_photo
 
@@ -59,7 +61,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
                 smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
-                lm_kw: dict | None = None, check_contour: bool = True) -> dict:
+                lm_kw: dict | None = None, check_contour: bool = True, deterministic: bool = False) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -83,7 +85,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     drawn through where the landmark fit puts those points, less its non-skin pixels near them
     (:func:`.photometric.skin_mask`; the photo's notes and ``metrics.contour_left_out`` name the
     points). The default since 24 December (measured in docs/reconstruct.md); it changes nothing on
-    a photo where no point is flagged."""
+    a photo where no point is flagged. ``deterministic``: fit with one Dr.Jit and one torch thread
+    (:func:`mi_lego.render.backend.single_threaded`), so that the same photos and settings give
+    the same output bytes on every run (bit-reproducible; each step about 1.3x slower on 2 cores); by
+    default the fit uses every thread and two runs differ within the run-to-run spread."""
     import torch
     from tqdm import tqdm
 
@@ -114,7 +119,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     off = [off_skin_contour(ph.rgb, d.landmarks) if check_contour else np.zeros(68, bool) for ph, d in zip(photos, dets)]
     point_weights = [(~o).astype(np.float64) for o in off] if any(o.any() for o in off) else None
     bar = tqdm(total=lm_iters + iters + int(refine_kw.get("polish_iters", 0)), desc="reconstruct", unit="it", disable=not progress, leave=False)
-    try:
+    # the thread counts are restored (``deterministic``) before anything is written
+    with bar, (single_threaded() if deterministic else contextlib.nullcontext()):
         t1 = time.perf_counter()
         frozen = gaze_indices(model.expression_names) if freeze_gaze else ()
         init = fit_landmarks(model, [d.landmarks for d in dets], [ph.size for ph in photos], iters=lm_iters,
@@ -132,16 +138,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      frozen_expr=frozen, point_weights=point_weights,
                      **{"slide_contour": slide_contour, **(refine_kw or {})})
         t_ph = time.perf_counter() - t2
-    finally:
-        bar.close()
+        with torch.no_grad():
+            v_fit = model(torch.as_tensor(fit.identity)[None], torch.as_tensor(fit.expression[:1]))[0].numpy()
+            v_neu = model(torch.as_tensor(fit.identity)[None])[0].numpy()
+        t3 = time.perf_counter()
+        inner, inner_record, renders = fit_interior(model, uvs, fit, crops, res, spp=32)
+        t_in = time.perf_counter() - t3
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
-        v_fit = model(torch.as_tensor(fit.identity)[None], torch.as_tensor(fit.expression[:1]))[0].numpy()
-        v_neu = model(torch.as_tensor(fit.identity)[None])[0].numpy()
-    t3 = time.perf_counter()
-    inner, inner_record, renders = fit_interior(model, uvs, fit, crops, res, spp=32)
-    t_in = time.perf_counter() - t3
     # the caller's Photo objects stay as they were (photos_dets may be reused)
     notes = {str(ph.path): list(ph.notes) + ([f"dlib's jaw-contour points {', '.join(map(str, np.flatnonzero(o)))} "
                                               "lie off the skin (a background edge?): left out of the fit"]
@@ -198,6 +202,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                      "same_expression": bool(same_expression), "light_first": bool(light_first),
                      "smooth_fit": bool(smooth_fit), "freeze_gaze": bool(freeze_gaze),
                      "slide_contour": bool(slide_contour), "check_contour": bool(check_contour),
+                     "deterministic": bool(deterministic),
                      "landmark_fit": {"w_exp": EXPRESSION_PRIOR, **(lm_kw or {})},
                      "refine_defaults": {"w_lm": LANDMARK_WEIGHT, "w_exp": EXPRESSION_PRIOR}},
         "timings_s": {"read_detect": t_detect, "landmark_fit": t_lm, "photometric": t_ph, "interior": t_in,

@@ -8,6 +8,7 @@ Mitsuba code fails loudly rather than silently rendering on another backend.
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -48,6 +49,36 @@ def use_variant(variant: str = DEFAULT_VARIANT, threads: int | None = None):
     if threads is not None and backend == dr.JitBackend.LLVM:
         dr.set_thread_count(int(threads))
     return mi
+
+
+@contextmanager
+def single_threaded(variant: str = DEFAULT_VARIANT):
+    """Run the block with one Dr.Jit (LLVM) worker thread and one torch thread; both counts are
+    restored afterwards, also on an error.
+
+    What it is for: bit-reproducible optimisation. Forward renders are bit-identical at any
+    thread count, but the adjoint's float scatter-adds land in a different order on 2+ threads
+    (differences of 1e-7 relative), and a few hundred optimiser steps amplify them
+    (``docs/reconstruct.md``, "Bit-reproducible fits"). With one thread each, the same input
+    gives the same bytes, in one process and across processes. It costs the second core.
+    Write EXRs with :func:`mi_lego.render.write_exr` (OpenEXR), not ``mi.Bitmap.write``, inside the
+    block: the latter hung at one thread (``../shared/design/mitsuba_notes.md``).
+    ``variant``: as for :func:`use_variant` (the thread count belongs to the LLVM backend)."""
+    import drjit as dr
+    import torch
+
+    use_variant(variant)
+    llvm = variant.startswith("llvm")
+    dr_before, torch_before = (dr.thread_count() if llvm else None), torch.get_num_threads()
+    try:
+        if llvm:
+            dr.set_thread_count(1)
+        torch.set_num_threads(1)
+        yield
+    finally:
+        if llvm:
+            dr.set_thread_count(dr_before)
+        torch.set_num_threads(torch_before)
 
 
 def gpu_available() -> bool:

@@ -141,3 +141,19 @@ def test_divergence_guard_stops_a_wrecking_run_and_force_goes_on(face, exemplar,
     # a healthy run (the test above's settings) never trips it
     finetune(_cfg(iterations=8, w_clip=0.0, w_in=0.0, w_across=0.0, w_style=0.0, single_view=True, guard_warmup=2),
              tmp_path / "c", ds=make_ds(), encoder=encoder, model=face, exemplar=exemplar)
+
+
+def test_render_threads_1_makes_the_fine_tune_bit_reproducible(face, exemplar, tmp_path, make_ds, encoder):
+    """render_threads = 1 (with the default one torch thread): two fine-tunes with renders give the
+    same D_T bit for bit (with 2 Dr.Jit threads the adjoint's float scatter-adds land in another
+    order on every run); the test's own thread counts are given back afterwards."""
+    from mi_lego.render.backend import single_threaded
+
+    cfg = _cfg(iterations=3, ckpt_every=0, render_threads=1)
+    with single_threaded():  # finetune sets the counts process-wide; give the suite its own back
+        for d in ("a", "b"):
+            finetune(cfg, tmp_path / d, ds=make_ds(), encoder=encoder, model=face, exemplar=exemplar)
+    a, b = (read_checkpoint(tmp_path / d / "D_T.pt")["state_dict"] for d in ("a", "b"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    moved = [k for k in a if not torch.equal(a[k], make_ds().state_dict()[k])]
+    assert moved  # the runs did train (D_T is not D_S)

@@ -137,3 +137,48 @@ def test_avatar_glb_is_the_face_model(tmp_path):
     assert doc["materials"][inner["material"]]["doubleSided"] is True
     clip = accessor_array(doc, data, doc["animations"][0]["samplers"][0]["output"]).reshape(3, -1)
     np.testing.assert_allclose(clip[1], e_fit, atol=1e-7)
+
+
+def test_cli_reconstruct_deterministic_gives_the_same_bytes(tmp_path, capsys):
+    """--deterministic: two runs give byte-identical meshes, albedo, interior and avatar (one Dr.Jit
+    and one torch thread; by default the adjoint's float atomics on 2+ threads make runs differ),
+    the record says so, and both thread counts are back where they were afterwards."""
+    import hashlib
+
+    import drjit as dr
+    import torch
+    from PIL import Image
+
+    from mi_lego.cli import main
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(skimage_data.astronaut()).save(photo)
+    before = (dr.thread_count(), torch.get_num_threads())
+    digests = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "12",
+                "--lm-iters", "30", "--res", "48", "--spp", "2", "--deterministic"]
+        assert main(args) == 0, capsys.readouterr().err
+        rec = json.loads((out / "reconstruction.json").read_text())
+        assert rec["settings"]["deterministic"] is True
+        assert (dr.thread_count(), torch.get_num_threads()) == before
+        digests.append({f: hashlib.sha256((out / f).read_bytes()).hexdigest()
+                        for f in ("mesh.obj", "neutral.obj", "albedo.png", "interior.ply", "avatar.glb", "figure.png")})
+    assert digests[0] == digests[1]
+
+
+def test_single_threaded_restores_the_thread_counts_on_error():
+    """single_threaded sets one Dr.Jit and one torch thread inside the block and gives back the
+    caller's counts afterwards, also when the block raises."""
+    import drjit as dr
+    import torch
+
+    from mi_lego.render.backend import single_threaded
+
+    before = (dr.thread_count(), torch.get_num_threads())
+    with pytest.raises(RuntimeError, match="inside"):
+        with single_threaded():
+            assert (dr.thread_count(), torch.get_num_threads()) == (1, 1)
+            raise RuntimeError("inside")
+    assert (dr.thread_count(), torch.get_num_threads()) == before
