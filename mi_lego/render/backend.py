@@ -68,16 +68,14 @@ def single_threaded(variant: str = DEFAULT_VARIANT):
     import torch
 
     use_variant(variant)
-    llvm = variant.startswith("llvm")
-    dr_before, torch_before = (dr.thread_count() if llvm else None), torch.get_num_threads()
+    dr_before = dr.thread_count() if variant.startswith("llvm") else None  # None: use_variant leaves it
+    torch_before = torch.get_num_threads()
     try:
-        if llvm:
-            dr.set_thread_count(1)
+        use_variant(variant, threads=1)
         torch.set_num_threads(1)
         yield
     finally:
-        if llvm:
-            dr.set_thread_count(dr_before)
+        use_variant(variant, threads=dr_before)
         torch.set_num_threads(torch_before)
 
 

@@ -167,18 +167,3 @@ def test_cli_reconstruct_deterministic_gives_the_same_bytes(tmp_path, capsys):
                         for f in ("mesh.obj", "neutral.obj", "albedo.png", "interior.ply", "avatar.glb", "figure.png")})
     assert digests[0] == digests[1]
 
-
-def test_single_threaded_restores_the_thread_counts_on_error():
-    """single_threaded sets one Dr.Jit and one torch thread inside the block and gives back the
-    caller's counts afterwards, also when the block raises."""
-    import drjit as dr
-    import torch
-
-    from mi_lego.render.backend import single_threaded
-
-    before = (dr.thread_count(), torch.get_num_threads())
-    with pytest.raises(RuntimeError, match="inside"):
-        with single_threaded():
-            assert (dr.thread_count(), torch.get_num_threads()) == (1, 1)
-            raise RuntimeError("inside")
-    assert (dr.thread_count(), torch.get_num_threads()) == before

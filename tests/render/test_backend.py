@@ -1,7 +1,9 @@
-"""mi_lego.render.backend.owned: one copy kernel whatever the source buffer's alignment."""
+"""mi_lego.render.backend: ``owned`` makes one copy kernel whatever the source buffer's alignment;
+``single_threaded`` gives the caller's thread counts back."""
 
 import drjit as dr
 import numpy as np
+import pytest
 
 from mi_lego.render.backend import owned, use_variant
 
@@ -40,3 +42,18 @@ def test_owned_copy_kernel_does_not_depend_on_alignment():
     assert all(h == hashes[0] and len(h) == 1 for h in hashes), hashes
     ints = [np.arange(7, dtype=np.int64), list(range(7))]  # other dtypes and sequences convert
     assert [list(np.array(owned(mi.UInt32, x))) for x in ints] == [list(range(7))] * 2
+
+
+def test_single_threaded_restores_the_thread_counts_on_error():
+    """single_threaded sets one Dr.Jit and one torch thread inside the block and gives back the
+    caller's counts afterwards, also when the block raises."""
+    import torch
+
+    from mi_lego.render.backend import single_threaded
+
+    before = (dr.thread_count(), torch.get_num_threads())
+    with pytest.raises(RuntimeError, match="inside"):
+        with single_threaded():
+            assert (dr.thread_count(), torch.get_num_threads()) == (1, 1)
+            raise RuntimeError("inside")
+    assert (dr.thread_count(), torch.get_num_threads()) == before
