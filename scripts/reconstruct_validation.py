@@ -33,7 +33,8 @@ Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_va
 (about 10 minutes on 2 cores; `--no-light-first` for the one-stage schedule, which writes
 results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
-reuse the rendered photos between runs).
+reuse the rendered photos between runs, `--light-peak 1` for the opt-in scale convention of
+`reconstruct(light_peak=...)`, which writes results/reconstruct_validation_peak.{md,json}).
 
 `--oracle-albedo true|blur|tone` is a diagnostic, not a method: the photometric fit starts from the
 case's true albedo (or that albedo blurred by 6 texels, or its median skin tone everywhere) and
@@ -279,6 +280,9 @@ def main() -> int:
     ap.add_argument("--deterministic", action="store_true",
                     help="reconstruct(deterministic=True): one Dr.Jit and one torch thread, so that a rerun "
                          "gives the same numbers (times aside)")
+    ap.add_argument("--light-peak", type=float, metavar="E",
+                    help="reconstruct(light_peak=E): the light's peak irradiance held at E after the warm-up "
+                         "(opt-in; writes results/reconstruct_validation_peak.{md,json})")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
@@ -287,7 +291,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.out is None:
         args.out = str(REPO / "results" / ("reconstruct_validation" + ("" if args.light_first else "_plain")
-                                           + ("_smooth" if args.smooth_fit else "")))
+                                           + ("_smooth" if args.smooth_fit else "")
+                                           + ("_peak" if args.light_peak is not None else "")))
     if args.iters is None:
         args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
     if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
@@ -329,7 +334,7 @@ def main() -> int:
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, lm_kw=lm_kw, same_camera=c.get("same", False),
                               same_expression=c.get("same", False), light_first=args.light_first,
-                              deterministic=args.deterministic)
+                              deterministic=args.deterministic, light_peak=args.light_peak)
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
             rows.append(row)
@@ -410,6 +415,7 @@ def main() -> int:
            "settings": {"iters": args.iters, "res": rows_res(rows), "smooth_fit": bool(args.smooth_fit), "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
                         "oracle_albedo": args.oracle_albedo, "deterministic": bool(args.deterministic),
+                        "light_peak": args.light_peak,
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
@@ -475,6 +481,8 @@ def markdown(rec) -> str:
          + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
             if rec["settings"].get("oracle_albedo") else "")
          + (f"; `--refine-kw {json.dumps(rec['settings']['refine_kw'])}`" if rec["settings"].get("refine_kw") else "")
+         + (f"; **`--light-peak {rec['settings']['light_peak']:g}`** (the light's peak irradiance held at that value "
+            "after the warm-up, opt-in)" if rec["settings"].get("light_peak") is not None else "")
          + ("; `--deterministic` (one Dr.Jit and one torch thread: a rerun gives the same numbers)"
             if rec["settings"].get("deterministic") else "")
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, "

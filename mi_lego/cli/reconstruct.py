@@ -23,6 +23,11 @@ def register(sub) -> None:
                    help="albedo / light gauge, a smoother albedo during the fit, then an albedo-only polish, 256 px "
                         "(opt-in: better relighting up to the unknown scale on synthetic faces, mixed on real ones; "
                         "docs/reconstruct.md)")
+    p.add_argument("--light-peak", type=float, metavar="E",
+                   help="after the light-first warm-up, hold the light's peak irradiance (ambient + sun / pi: what a "
+                        "white surface facing the sun reads) at E, so that the albedo is in units of that surface "
+                        "(opt-in; by default the scale is where the warm-up left it, which a photo does not decide; "
+                        "1.0 measured in docs/reconstruct.md)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",
@@ -59,7 +64,7 @@ def run(args) -> int:
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
                     same_expression=args.same_expression, light_first=args.light_first,
                     smooth_fit=args.smooth_fit, slide_contour=args.slide_contour,
-                    check_contour=args.contour_check, deterministic=args.deterministic)
+                    check_contour=args.contour_check, deterministic=args.deterministic, light_peak=args.light_peak)
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

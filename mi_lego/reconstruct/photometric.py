@@ -365,8 +365,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            fit_shape: bool = True, offsets: np.ndarray | None = None, relight_at: float = 0.0,
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
-           dir_search_at: float | tuple = 0.0, gauge: bool | float = False, polish_iters: int = 0, polish_smooth: float = 20.0,
-           polish_sym: float | None = None,
+           dir_search_at: float | tuple = 0.0, gauge: bool | float = False, gauge_peak: float | None = None,
+           polish_iters: int = 0, polish_smooth: float = 20.0, polish_sym: float | None = None,
            frozen_expr=(), slide_contour: bool = False, point_weights=None, albedo0: np.ndarray | None = None,
            progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
@@ -389,7 +389,11 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     not the photo's to decide; without the gauge the regularisers, which grow with the albedo squared,
     drift it darker); a fraction in (0, 1): from that fraction of the iterations on, hold each colour
     channel's mean ambient at the value it has then (the scale and colour balance that the
-    light-first warm-up found; each channel has its own albedo / light scale). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
+    light-first warm-up found; each channel has its own albedo / light scale). ``gauge_peak`` (with a
+    fractional ``gauge``): hold instead each channel's peak irradiance factor ``ambient + sun / pi`` (what a
+    white surface facing the sun would read), with the colour balance the warm-up found and its mean over the
+    channels at ``gauge_peak`` (1.0: the albedo in units of that white surface; None: the ambient where the
+    warm-up left it). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
     and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none);
     ``polish_sym``: the polish's symmetry weight (None: ``w_sym``).
@@ -493,6 +497,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         gauge_from = int(gauge * iters)
     else:
         raise ValueError(f"gauge: True, False or a fraction of the iterations in (0, 1), not {gauge!r}")
+    if gauge_peak is not None and (isinstance(gauge, bool) or not (math.isfinite(gauge_peak) and gauge_peak > 0)):
+        raise ValueError(f"gauge_peak: a positive number with a fractional gauge, not {gauge_peak!r} "
+                         f"with gauge={gauge!r}")
     gauge_ref = float(ambient0)
     history = []
     uv_px = np.clip(np.floor(uv * np.array([TEX_SHAPE[1], TEX_SHAPE[0]])).astype(int), 0,
@@ -562,9 +569,12 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                 # scale with the albedo squared) cannot lower themselves by darkening the albedo and
                 # brightening the light, nor, with only the mean held, by trading one channel's light
                 # against another's (Grace Hopper's photo: green ambient 0.40 -> 0.05)
+                held = amb if gauge_peak is None else amb + sun / math.pi  # (P, 3)
                 if it == gauge_from and not isinstance(gauge, bool):
-                    gauge_ref = amb.mean(0).clamp_min(1e-4)
-                k = (amb.mean() / gauge_ref) if isinstance(gauge, bool) else amb.mean(0) / gauge_ref
+                    gauge_ref = held.mean(0).clamp_min(1e-4)
+                    if gauge_peak is not None:
+                        gauge_ref = gauge_ref * (gauge_peak / gauge_ref.mean())
+                k = (amb.mean() / gauge_ref) if isinstance(gauge, bool) else held.mean(0) / gauge_ref
                 if bool((k > 0).all()):
                     amb.div_(k)
                     sun.div_(k)

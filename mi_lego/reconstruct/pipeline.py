@@ -61,7 +61,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 progress: bool = True, photos_dets=None, model=None, lm_offsets: bool = True, refine_kw: dict | None = None,
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
                 smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
-                lm_kw: dict | None = None, check_contour: bool = True, deterministic: bool = False) -> dict:
+                lm_kw: dict | None = None, check_contour: bool = True, deterministic: bool = False,
+                light_peak: float | None = None) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -88,7 +89,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     a photo where no point is flagged. ``deterministic``: fit with one Dr.Jit and one torch thread
     (:func:`mi_lego.render.backend.single_threaded`), so that the same photos and settings give
     the same output bytes on every run (bit-reproducible; each step about 1.3x slower on 2 cores); by
-    default the fit uses every thread and two runs differ within the run-to-run spread."""
+    default the fit uses every thread and two runs differ within the run-to-run spread.
+    ``light_peak``: after the light-first warm-up, hold the fitted light's peak irradiance factor
+    ``ambient + sun / pi`` (what a white surface facing the sun reads) at this value, mean over the colour
+    channels, instead of the ambient where the warm-up left it (``refine(gauge_peak=...)``): the albedo in
+    units of that white surface. Opt-in (1.0 measured in docs/reconstruct.md); needs the light-first
+    schedule's gauge, so not with ``light_first=False`` or ``smooth_fit``."""
+    import math
+
     import torch
     from tqdm import tqdm
 
@@ -102,6 +110,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     if res is None:
         res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
     refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
+    if light_peak is not None:
+        g = refine_kw.get("gauge", False)
+        if not (isinstance(light_peak, (int, float)) and math.isfinite(light_peak) and light_peak > 0):
+            raise ReconstructError(f"light peak: a positive number, not {light_peak!r}")
+        if isinstance(g, bool) or not 0.0 < g < 1.0:
+            raise ReconstructError("light peak: it replaces the light-first schedule's gauge, so it cannot be used "
+                                   "with the one-stage schedule (--no-light-first) or with --smooth-fit")
+        refine_kw["gauge_peak"] = float(light_peak)
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0

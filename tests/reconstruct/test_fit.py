@@ -385,7 +385,8 @@ def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
 def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     """What ``refine(gauge=True)`` relies on: albedo x k under lights / k renders the same image
     (up to float rounding); and with the gauge on, the fit ends with the mean ambient at its start
-    (``gauge=True``) or where it was when the gauge began (``gauge=0.5``)."""
+    (``gauge=True``) or where it was when the gauge began (``gauge=0.5``); ``gauge_peak`` holds the
+    peak irradiance factor instead."""
     from mi_lego.reconstruct.photometric import make_crop, refine, vertex_normals
     from mi_lego.reconstruct.synth import procedural_albedo, render_photo
 
@@ -422,6 +423,16 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     assert abs(float(held.ambient.mean()) - moved) < 1e-5, (float(held.ambient.mean()), moved)
     with pytest.raises(ValueError, match="gauge"):
         refine(m, s, [crop], [lm], init, iters=2, gauge=1.5, **kw)
+    # gauge_peak: from the same step on, each channel's peak irradiance factor ambient + sun / pi is
+    # held instead, with the free fit's colour balance at that step and its channel mean at 1.0
+    peak = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, gauge_peak=1.0, **kw)
+    got = peak.ambient[0] + peak.sun[0] / math.pi
+    balance = free4.ambient[0] + free4.sun[0] / math.pi
+    np.testing.assert_allclose(got, balance / balance.mean(), rtol=1e-5)
+    assert abs(float(balance.mean()) - 1.0) > 1e-3, balance  # the gauge did move it
+    for bad in (dict(gauge=True, gauge_peak=1.0), dict(gauge=0.5, gauge_peak=0.0), dict(gauge=0.5, gauge_peak=float("nan"))):
+        with pytest.raises(ValueError, match="gauge_peak"):
+            refine(m, s, [crop], [lm], init, iters=2, **kw, **bad)
 
 
 def test_scene_backward_only_for_the_inputs_asked(setup):

@@ -167,3 +167,23 @@ def test_cli_reconstruct_deterministic_gives_the_same_bytes(tmp_path, capsys):
                         for f in ("mesh.obj", "neutral.obj", "albedo.png", "interior.ply", "avatar.glb", "figure.png")})
     assert digests[0] == digests[1]
 
+
+
+def test_cli_reconstruct_light_peak_holds_the_peak_irradiance(tmp_path, capsys):
+    """--light-peak E: the record's refine settings carry ``gauge_peak`` E, and the fitted light's peak
+    irradiance factor ambient + sun / pi ends with its mean over the colour channels at E."""
+    from PIL import Image
+
+    from mi_lego.cli import main
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(skimage_data.astronaut()).save(photo)
+    out = tmp_path / "out"
+    args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "6",
+            "--lm-iters", "20", "--res", "32", "--spp", "1", "--light-peak", "0.8"]
+    assert main(args) == 0, capsys.readouterr().err
+    rec = json.loads((out / "reconstruction.json").read_text())
+    assert rec["settings"]["refine"]["gauge_peak"] == 0.8
+    light = rec["lighting"][0]
+    peak = np.asarray(light["ambient_rgb"]) + np.asarray(light["sun_irradiance_rgb"]) / np.pi
+    assert abs(float(peak.mean()) - 0.8) < 1e-4, peak
