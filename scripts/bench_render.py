@@ -40,6 +40,9 @@ iteration):
   would take at 100 % efficiency; the bare queries are timed once before the rounds and again
   at the end of every round, and the "paired" ratio divides each round's iteration by the
   bound of its own round;
+- the default path alone (``--alone-rounds``, 16): after the interleaved rounds, the other
+  renderers freed, its iteration and the bound timed in turn, as a training loop runs one
+  renderer (the same paired ratio);
 - a ``dr.freeze`` check: a frozen 10-view forward replayed while the face moves, compared
   with the unrecorded renders.
 
@@ -51,6 +54,7 @@ sppc = sppp = 16; error = ||g - g_ref|| / ||g_ref|| over 3 seeds; efficiency = 1
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import resource
@@ -485,6 +489,7 @@ def targets(data: dict) -> list[tuple[str, float, float, bool]]:
     first = data["first_call"]["warm"]["fwdbwd_s"]
     ratio = fused / data["bound"]["bound_s"]  # the steady iteration (the profiled one adds syncs)
     paired = bound_paired(data)
+    alone = data.get("alone")
     out = [("steady fwd+bwd s", fused, TARGETS["steady_fwdbwd_s"], fused <= TARGETS["steady_fwdbwd_s"]),
            ("first call fwd+bwd s (warm kernel cache)", first, TARGETS["first_call_s"], first <= TARGETS["first_call_s"]),
            ("naive / fused", naive / fused, TARGETS["speedup_vs_naive"], naive / fused >= TARGETS["speedup_vs_naive"]),
@@ -494,6 +499,11 @@ def targets(data: dict) -> list[tuple[str, float, float, bool]]:
         out.append(("steady iteration / Monte Carlo bound, paired: median over the rounds of each "
                     f"round's iteration / the bound timed in that round (IQR {paired[0]:.2f}-{paired[2]:.2f})",
                     paired[1], TARGETS["bound_ratio"], paired[1] <= TARGETS["bound_ratio"]))
+    if alone:
+        q = paired_ratio([x["fwdbwd_s"] for x in alone["steady"]], alone["rounds_bound_s"])
+        out.append(("the same, paired, the default path alone after the interleaved rounds (as a training loop runs "
+                    f"it; {len(alone['steady'])} rounds, IQR {q[0]:.2f}-{q[2]:.2f})",
+                    q[1], TARGETS["bound_ratio"], q[1] <= TARGETS["bound_ratio"]))
     return out
 
 
@@ -582,6 +592,14 @@ def write_md(path: Path, data: dict) -> None:
                       f"median **{q[1]:.2f}x** (IQR {q[0]:.2f}-{q[2]:.2f}). The bound above was timed once, "
                       "before the rounds: on a host whose speed drifts, the two sides of its ratio come from "
                       "different minutes."]
+        al = data.get("alone")
+        if al:
+            qa = paired_ratio([x["fwdbwd_s"] for x in al["steady"]], al["rounds_bound_s"])
+            lines += ["", f"The default path alone after the interleaved rounds (the other renderers freed; as a "
+                      f"training loop runs one renderer), {len(al['steady'])} rounds, the bound timed after each: "
+                      f"steady {al['steady_median']['fwdbwd_s']:.2f} s, bound median "
+                      f"{statistics.median(al['rounds_bound_s']):.3f} s, paired **{qa[1]:.2f}x** "
+                      f"(IQR {qa[0]:.2f}-{qa[2]:.2f})."]
         fz = data.get("freeze")
         if fz:
             lines += ["", "## `dr.freeze` check", "",
@@ -616,6 +634,9 @@ def main() -> int:
     ap.add_argument("--sppc", type=int, default=None, help="default: the Renderer's default")
     ap.add_argument("--sppp", type=int, default=None)
     ap.add_argument("--rounds", type=int, default=4, help="interleaved steady-state rounds")
+    ap.add_argument("--alone-rounds", type=int, default=16,
+                    help="rounds of the default path alone after the interleaved ones, the bound timed in each "
+                         "(a training loop runs one renderer; 0: skip)")
     ap.add_argument("--regions", default="head", help="comma list of FaceModel regions (head: 11,248 vertices)")
     ap.add_argument("--no-naive", action="store_true", help="skip the naive path (slow to compile)")
     ap.add_argument("--study", action="store_true")
@@ -659,6 +680,7 @@ def main() -> int:
         data.update(machine=machine_info(), versions=package_versions(), variant=DEFAULT_VARIANT, date=now)
         data["config"] = {"rig": Path(a.rig).name, "res": a.res, "spp": a.spp, "sppc": sppc, "sppp": sppp,
                           "jitter": "on (training), new seed per iteration", "threads": 2, "rounds": a.rounds,
+                          "alone_rounds": a.alone_rounds,
                           "variant": DEFAULT_VARIANT,
                           "kernel_cache": "warm" if a.warm_cache else "fresh",
                           "load_average_at_start": open("/proc/loadavg").read().split()[:3]}
@@ -701,6 +723,14 @@ def main() -> int:
                                   "peak_rss_mb_after": peak_rss_mb()})
             if probes:
                 bound["rounds_bound_s"] = probes
+            if probe is not None and a.alone_rounds > 0:
+                # the default path alone, as a training loop runs it (the other renderers freed first)
+                fused = paths.pop("fused")
+                paths.clear()
+                gc.collect()
+                res_alone, probes_alone = bench_paths({"fused": fused}, a.alone_rounds, probe)
+                data["alone"] = {"steady": res_alone["fused"]["steady"], "rounds_bound_s": probes_alone,
+                                 "steady_median": res_alone["fused"]["steady_median"]}
         data["profile"] = profile("head", *settings)
         print("profile", json.dumps(data["profile"]), flush=True)
         data["bound"] = bound
