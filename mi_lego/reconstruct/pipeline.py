@@ -54,6 +54,16 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
 #: Render / crop size of the photometric fit (pixels); ``smooth_fit`` uses
 #: :data:`.photometric.SMOOTH_FIT_RES` unless ``res`` is given.
 DEFAULT_RES = 160
+#: share of the face tile at the albedo's upper limit above which the record notes it (the
+#: portraits: at most 0.02 % by default; astronaut 0.3 % and Grace Hopper 6 % with --light-peak 1)
+ALBEDO_LIMIT_NOTE = 0.02
+
+
+def albedo_at_limit(albedo: np.ndarray, limit: float = 0.995) -> float:
+    """Share (0..1) of the face tile's texels (the left half of ``albedo``: float (H, W, 3), linear,
+    0..1) with any channel at or above ``limit``."""
+    face = np.asarray(albedo)[:, : np.asarray(albedo).shape[1] // 2]
+    return float((face >= limit).any(-1).mean())
 
 
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
@@ -167,6 +177,14 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                                               "lie off the skin (a background edge?): left out of the fit"]
                                              if o.any() else [])
              for ph, o in zip(photos, off)}
+    # the albedo is clamped to [0, 1]: where a photo is brighter than the fitted light allows, it
+    # clips (Grace Hopper's bright photo under --light-peak 1: 6 % of the face tile)
+    at_limit = albedo_at_limit(fit.albedo)
+    if at_limit > ALBEDO_LIMIT_NOTE:
+        notes[str(photos[0].path)].append(
+            f"the albedo is at its upper limit (1.0) on {100 * at_limit:.1f} % of the face: the photo is brighter "
+            "than the fitted light allows" + (f" (--light-peak {light_peak:g}: a larger value, or the default, "
+                                             "leaves it room)" if light_peak is not None else ""))
     write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
     write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
     write_albedo(out / "albedo.png", fit.albedo)
@@ -210,7 +228,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                     "photometric": fit.metrics, "loss_first_last": [fit.history[0], fit.history[-1]]
                     if fit.history else [],
                     # per photo: dlib's jaw-contour points left out as off the skin (check_contour)
-                    "contour_left_out": [np.flatnonzero(o).tolist() for o in off]},
+                    "contour_left_out": [np.flatnonzero(o).tolist() for o in off],
+                    # share of the face tile's texels with a channel at the albedo's upper limit
+                    "albedo_at_limit": at_limit},
         "settings": {"res": res, "iters": iters, "lm_iters": lm_iters, "spp": spp, "seed": seed,
                      "min_eye_px": min_eye_px, "face": face,
                      "landmark_offsets": bool(lm_offsets and offsets is not None and np.abs(offsets).max() > 0),

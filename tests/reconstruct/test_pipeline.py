@@ -169,9 +169,20 @@ def test_cli_reconstruct_deterministic_gives_the_same_bytes(tmp_path, capsys):
 
 
 
+def test_albedo_at_limit_counts_the_face_tile():
+    from mi_lego.reconstruct.pipeline import albedo_at_limit
+
+    a = np.full((8, 16, 3), 0.5, np.float32)
+    a[:2, :8, 1] = 1.0  # a quarter of the face tile, one channel clipped
+    a[:, 8:] = 1.0  # the other tile does not count
+    assert albedo_at_limit(a) == 0.25
+    assert albedo_at_limit(np.zeros((8, 16, 3))) == 0.0
+
+
 def test_cli_reconstruct_light_peak_holds_the_peak_irradiance(tmp_path, capsys):
     """--light-peak E: the record's refine settings carry ``gauge_peak`` E, and the fitted light's peak
-    irradiance factor ambient + sun / pi ends with its mean over the colour channels at E."""
+    irradiance factor ambient + sun / pi ends with its mean over the colour channels at E. Far too
+    low an E for the photo (0.3) clips the albedo, and the record and the CLI say so."""
     from PIL import Image
 
     from mi_lego.cli import main
@@ -180,10 +191,14 @@ def test_cli_reconstruct_light_peak_holds_the_peak_irradiance(tmp_path, capsys):
     Image.fromarray(skimage_data.astronaut()).save(photo)
     out = tmp_path / "out"
     args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "6",
-            "--lm-iters", "20", "--res", "32", "--spp", "1", "--light-peak", "0.8"]
+            "--lm-iters", "20", "--res", "32", "--spp", "1", "--light-peak", "0.3"]
     assert main(args) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
     rec = json.loads((out / "reconstruction.json").read_text())
-    assert rec["settings"]["refine"]["gauge_peak"] == 0.8
+    assert rec["settings"]["refine"]["gauge_peak"] == 0.3
     light = rec["lighting"][0]
     peak = np.asarray(light["ambient_rgb"]) + np.asarray(light["sun_irradiance_rgb"]) / np.pi
-    assert abs(float(peak.mean()) - 0.8) < 1e-4, peak
+    assert abs(float(peak.mean()) - 0.3) < 1e-4, peak
+    assert rec["metrics"]["albedo_at_limit"] > 0.02
+    note = [n for n in rec["notes"][str(photo)] if "upper limit" in n]
+    assert len(note) == 1 and "--light-peak 0.3" in note[0] and "upper limit" in printed
