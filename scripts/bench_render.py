@@ -489,7 +489,7 @@ def targets(data: dict) -> list[tuple[str, float, float, bool]]:
     first = data["first_call"]["warm"]["fwdbwd_s"]
     ratio = fused / data["bound"]["bound_s"]  # the steady iteration (the profiled one adds syncs)
     paired = bound_paired(data)
-    alone = data.get("alone")
+    alone = bound_paired(data, alone=True)
     out = [("steady fwd+bwd s", fused, TARGETS["steady_fwdbwd_s"], fused <= TARGETS["steady_fwdbwd_s"]),
            ("first call fwd+bwd s (warm kernel cache)", first, TARGETS["first_call_s"], first <= TARGETS["first_call_s"]),
            ("naive / fused", naive / fused, TARGETS["speedup_vs_naive"], naive / fused >= TARGETS["speedup_vs_naive"]),
@@ -499,17 +499,20 @@ def targets(data: dict) -> list[tuple[str, float, float, bool]]:
         out.append(("steady iteration / Monte Carlo bound, paired: median over the rounds of each "
                     f"round's iteration / the bound timed in that round (IQR {paired[0]:.2f}-{paired[2]:.2f})",
                     paired[1], TARGETS["bound_ratio"], paired[1] <= TARGETS["bound_ratio"]))
-    if alone:
-        q = paired_ratio([x["fwdbwd_s"] for x in alone["steady"]], alone["rounds_bound_s"])
+    if alone is not None:
         out.append(("the same, paired, the default path alone after the interleaved rounds (as a training loop runs "
-                    f"it; {len(alone['steady'])} rounds, IQR {q[0]:.2f}-{q[2]:.2f})",
-                    q[1], TARGETS["bound_ratio"], q[1] <= TARGETS["bound_ratio"]))
+                    f"it; {len(data['alone']['steady'])} rounds, IQR {alone[0]:.2f}-{alone[2]:.2f})",
+                    alone[1], TARGETS["bound_ratio"], alone[1] <= TARGETS["bound_ratio"]))
     return out
 
 
-def bound_paired(data: dict):
+def bound_paired(data: dict, alone: bool = False):
     """(lower quartile, median, upper quartile) over the rounds of the default path's iteration
-    divided by the Monte Carlo bound timed at the end of the same round; None for runs without."""
+    divided by the Monte Carlo bound timed at the end of the same round; ``alone``: of its rounds
+    alone after the interleaved ones. None for runs without."""
+    if alone:
+        al = data.get("alone")
+        return paired_ratio([x["fwdbwd_s"] for x in al["steady"]], al["rounds_bound_s"]) if al else None
     rounds = data.get("bound", {}).get("rounds_bound_s")
     if not rounds:
         return None
@@ -594,7 +597,7 @@ def write_md(path: Path, data: dict) -> None:
                       "different minutes."]
         al = data.get("alone")
         if al:
-            qa = paired_ratio([x["fwdbwd_s"] for x in al["steady"]], al["rounds_bound_s"])
+            qa = bound_paired(data, alone=True)
             lines += ["", f"The default path alone after the interleaved rounds (the other renderers freed; as a "
                       f"training loop runs one renderer), {len(al['steady'])} rounds, the bound timed after each: "
                       f"steady {al['steady_median']['fwdbwd_s']:.2f} s, bound median "

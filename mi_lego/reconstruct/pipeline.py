@@ -62,8 +62,8 @@ ALBEDO_LIMIT_NOTE = 0.02
 def albedo_at_limit(albedo: np.ndarray, limit: float = 0.995) -> float:
     """Share (0..1) of the face tile's texels (the left half of ``albedo``: float (H, W, 3), linear,
     0..1) with any channel at or above ``limit``."""
-    face = np.asarray(albedo)[:, : np.asarray(albedo).shape[1] // 2]
-    return float((face >= limit).any(-1).mean())
+    albedo = np.asarray(albedo)
+    return float((albedo[:, : albedo.shape[1] // 2] >= limit).any(-1).mean())
 
 
 def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_eye_px: float = MIN_EYE_PX,
