@@ -33,8 +33,10 @@ Run: `MI_LEGO_DATA=../shared/ict_facekit .venv/bin/python scripts/reconstruct_va
 (about 10 minutes on 2 cores; `--no-light-first` for the one-stage schedule, which writes
 results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run, `--cases a,b` for a subset,
 `--no-offsets` to switch off the learned dlib -> ICT landmark correction, `--photo-cache DIR` to
-reuse the rendered photos between runs, `--light-peak 1` for the opt-in scale convention of
-`reconstruct(light_peak=...)`, which writes results/reconstruct_validation_peak.{md,json}).
+reuse the rendered photos between runs, `--light-peak E` for another peak of the scale convention of
+`reconstruct(light_peak=...)`, which writes results/reconstruct_validation_peak.{md,json}, and
+`--light-peak warmup` for the scale where the warm-up left the light, the default until 25 December,
+which writes results/reconstruct_validation_warmup.{md,json}).
 
 `--oracle-albedo true|blur|tone` is a diagnostic, not a method: the photometric fit starts from the
 case's true albedo (or that albedo blurred by 6 texels, or its median skin tone everywhere) and
@@ -66,7 +68,7 @@ from mi_lego.reconstruct.detect import LandmarkDetector, eye_distance  # noqa: E
 from mi_lego.reconstruct.landmark_fit import EXPRESSION_PRIOR, project, rodrigues, to_camera  # noqa: E402
 from mi_lego.reconstruct.photometric import (ALBEDO_SYMMETRY, DEFAULT_ITERS, LANDMARK_WEIGHT, LIGHT_FIRST, LIGHT_FIRST_ITERS, face_mask,  # noqa: E402
                                               linear_to_srgb, srgb_to_linear)
-from mi_lego.reconstruct.pipeline import reconstruct  # noqa: E402
+from mi_lego.reconstruct.pipeline import light_peak, reconstruct  # noqa: E402
 from mi_lego.reconstruct.synth import clutter, interior_truth, procedural_albedo, render_photo  # noqa: E402
 
 NARROW = 6706
@@ -280,9 +282,11 @@ def main() -> int:
     ap.add_argument("--deterministic", action="store_true",
                     help="reconstruct(deterministic=True): one Dr.Jit and one torch thread, so that a rerun "
                          "gives the same numbers (times aside)")
-    ap.add_argument("--light-peak", type=float, metavar="E",
+    ap.add_argument("--light-peak", type=light_peak, metavar="E|warmup",
                     help="reconstruct(light_peak=E): the light's peak irradiance held at E after the warm-up "
-                         "(opt-in; writes results/reconstruct_validation_peak.{md,json})")
+                         "(default 1, with the albedo cap; writes results/reconstruct_validation_peak.{md,json}); "
+                         "'warmup': the scale where the warm-up left it, the default until 25 December "
+                         "(results/reconstruct_validation_warmup.{md,json})")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
@@ -292,7 +296,8 @@ def main() -> int:
     if args.out is None:
         args.out = str(REPO / "results" / ("reconstruct_validation" + ("" if args.light_first else "_plain")
                                            + ("_smooth" if args.smooth_fit else "")
-                                           + ("_peak" if args.light_peak is not None else "")))
+                                           + ("" if args.light_peak is None else
+                                              "_warmup" if args.light_peak == "warmup" else "_peak")))
     if args.iters is None:
         args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
     if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
@@ -481,8 +486,10 @@ def markdown(rec) -> str:
          + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
             if rec["settings"].get("oracle_albedo") else "")
          + (f"; `--refine-kw {json.dumps(rec['settings']['refine_kw'])}`" if rec["settings"].get("refine_kw") else "")
-         + (f"; **`--light-peak {rec['settings']['light_peak']:g}`** (the light's peak irradiance held at that value "
-            "after the warm-up, opt-in)" if rec["settings"].get("light_peak") is not None else "")
+         + (f"; **`--light-peak {rec['settings']['light_peak']}`** ("
+            + ("the scale where the warm-up left the light, the default until 25 December"
+               if rec["settings"]["light_peak"] == "warmup" else "the light's peak irradiance held at that value "
+               "after the warm-up") + ")" if rec["settings"].get("light_peak") is not None else "")
          + ("; `--deterministic` (one Dr.Jit and one torch thread: a rerun gives the same numbers)"
             if rec["settings"].get("deterministic") else "")
          + (f"; expression prior {d['expression_prior']:g}, photometric landmark weight {d['landmark_weight']:g}, "

@@ -7,6 +7,7 @@ import argparse
 
 def register(sub) -> None:
     from ..reconstruct.detect import MIN_EYE_PX
+    from ..reconstruct.pipeline import light_peak
 
     p = sub.add_parser("reconstruct", help="photo(s) of one person -> mesh with UV albedo, lighting, fit report")
     p.add_argument("photos", nargs="+", metavar="PHOTO", help="PNG / JPEG photos of one person")
@@ -23,11 +24,11 @@ def register(sub) -> None:
                    help="albedo / light gauge, a smoother albedo during the fit, then an albedo-only polish, 256 px "
                         "(opt-in: better relighting up to the unknown scale on synthetic faces, mixed on real ones; "
                         "docs/reconstruct.md)")
-    p.add_argument("--light-peak", type=float, metavar="E",
+    p.add_argument("--light-peak", type=light_peak, metavar="E|warmup",
                    help="after the light-first warm-up, hold the light's peak irradiance (ambient + sun / pi: what a "
-                        "white surface facing the sun reads) at E, so that the albedo is in units of that surface "
-                        "(opt-in; by default the scale is where the warm-up left it, which a photo does not decide; "
-                        "1.0 measured in docs/reconstruct.md)")
+                        "white surface facing the sun reads) at E, raised where the face would need an albedo over "
+                        "0.95, so that the albedo is in units of that surface (default 1; 'warmup': the scale where "
+                        "the warm-up left the light, the default until 25 December; docs/reconstruct.md)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",

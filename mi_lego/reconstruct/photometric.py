@@ -47,14 +47,21 @@ TEX_SHAPE = (128, 256)
 #: one-sided in a real photo (astronaut: photo PSNR on the skin mask 28.9 dB without the polish, 30.5
 #: with it; ID[dlib] 0.485 -> 0.475-0.478; Grace Hopper 0.373 -> 0.347-0.355), and the tuning faces' relit PSNR
 #: did not move beyond noise (29.71 -> 29.66 dB after one gain).
+#: Since 25 December (second session) the gauge holds the light's peak irradiance factor at 1 (a white
+#: surface facing the sun reads 1, so the albedo has units) instead of the ambient where the warm-up
+#: left it, and raises that peak when more than 1 % of the face would need an albedo over 0.95 (a
+#: bright photo): held-out relit PSNR 28.8 -> 30.1 dB raw; Grace Hopper's ID[dlib] 0.355 -> 0.329
+#: (peak 1 without the cap: 0.39, her albedo clipped); docs/reconstruct.md, "The albedo cap".
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34,
-               "polish_iters": 20, "polish_sym": 0.5}
+               "gauge_peak": 1.0, "albedo_cap": 0.95, "polish_iters": 20, "polish_sym": 0.5}
 #: ``reconstruct(smooth_fit=True)`` / ``--smooth-fit`` (22 December; opt-in): on top of the light-first
 #: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
 #: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
 #: Tuning faces (identity seed 8100): relit PSNR after one gain 28.3 -> 29.8 dB. Held out, mixed:
 #: validation faces 28.4 -> 29.0 dB after one gain but 27.3 -> 26.3 dB raw; Grace Hopper's ID[dlib]
 #: 0.391 -> 0.410 (0.373-0.395 over the default's runs); so not the default (docs/reconstruct.md).
+#: ``refine(albedo_cap=...)``: the share of the face tile's texels allowed above the cap.
+ALBEDO_CAP_SHARE = 0.01
 SMOOTH_FIT = {"gauge": True, "w_smooth": 80.0, "polish_iters": 20, "polish_smooth": 20.0}
 SMOOTH_FIT_RES = 256
 #: Weight of the landmark term in the photometric fit (0.15 from 17 to 22 December). With the
@@ -366,7 +373,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            share_expression: bool = False, light_search: bool = True, lr_light: float = 0.02, ambient0: float = 0.45,
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, gauge_peak: float | None = None,
-           polish_iters: int = 0, polish_smooth: float = 20.0, polish_sym: float | None = None,
+           albedo_cap: float | None = None, polish_iters: int = 0, polish_smooth: float = 20.0, polish_sym: float | None = None,
            frozen_expr=(), slide_contour: bool = False, point_weights=None, albedo0: np.ndarray | None = None,
            progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
@@ -393,7 +400,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     fractional ``gauge``): hold instead each channel's peak irradiance factor ``ambient + sun / pi`` (what a
     white surface facing the sun would read), with the colour balance the warm-up found and its mean over the
     channels at ``gauge_peak`` (1.0: the albedo in units of that white surface; None: the ambient where the
-    warm-up left it). ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
+    warm-up left it). ``albedo_cap`` (with ``gauge_peak``): whenever, after a gauge step, more than
+    :data:`ALBEDO_CAP_SHARE` of the face tile's texels have a channel above ``albedo_cap``, raise the held
+    peak until they do not (the light x s, the albedo / s; never lowered): a photo brighter than the
+    peak assumes then gets a brighter light instead of a clipped albedo. ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
     and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none);
     ``polish_sym``: the polish's symmetry weight (None: ``w_sym``).
@@ -500,6 +510,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     if gauge_peak is not None and (isinstance(gauge, bool) or not (math.isfinite(gauge_peak) and gauge_peak > 0)):
         raise ValueError(f"gauge_peak: a positive number with a fractional gauge, not {gauge_peak!r} "
                          f"with gauge={gauge!r}")
+    if albedo_cap is not None and (gauge_peak is None or not (math.isfinite(albedo_cap) and 0 < albedo_cap <= 1)):
+        raise ValueError(f"albedo_cap: a number in (0, 1] with gauge_peak, not {albedo_cap!r} "
+                         f"with gauge_peak={gauge_peak!r}")
     gauge_ref = float(ambient0)
     history = []
     uv_px = np.clip(np.floor(uv * np.array([TEX_SHAPE[1], TEX_SHAPE[0]])).astype(int), 0,
@@ -579,6 +592,18 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     amb.div_(k)
                     sun.div_(k)
                     tex.mul_(k)
+                if albedo_cap is not None:
+                    # a bright photo: the fixed peak would need an albedo over 1, which the clamp cuts
+                    # (Grace Hopper at peak 1: 6 % of the face tile at the limit); raise the peak instead.
+                    # Before the clamp, so the gauge's first step can move straight to the needed peak
+                    q = float(torch.quantile(tex[:, :W2].amax(-1).flatten(),
+                                             1.0 - ALBEDO_CAP_SHARE))
+                    if q > albedo_cap:
+                        s_up = q / albedo_cap
+                        amb.mul_(s_up)
+                        sun.mul_(s_up)
+                        tex.div_(s_up)
+                        gauge_ref = gauge_ref * s_up
             tex.clamp_(0.0, 1.0)
         history.append(float(total.detach()))
         if progress is not None:

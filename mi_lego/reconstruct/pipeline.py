@@ -55,8 +55,14 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
 #: :data:`.photometric.SMOOTH_FIT_RES` unless ``res`` is given.
 DEFAULT_RES = 160
 #: share of the face tile at the albedo's upper limit above which the record notes it (the
-#: portraits: at most 0.02 % by default; astronaut 0.3 % and Grace Hopper 6 % with --light-peak 1)
+#: portraits: at most 0.02 % by default and with --light-peak warmup; astronaut 0.3 % and Grace
+#: Hopper 6 % at peak 1 without the albedo cap)
 ALBEDO_LIMIT_NOTE = 0.02
+
+
+def light_peak(text: str) -> float | str:
+    """``--light-peak``'s value (an argparse type): a number, checked by :func:`reconstruct`, or ``warmup``."""
+    return "warmup" if text.strip().lower() == "warmup" else float(text)
 
 
 def albedo_at_limit(albedo: np.ndarray, limit: float = 0.995) -> float:
@@ -72,7 +78,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
                 smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
                 lm_kw: dict | None = None, check_contour: bool = True, deterministic: bool = False,
-                light_peak: float | None = None) -> dict:
+                light_peak: float | str | None = None) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -100,11 +106,13 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     (:func:`mi_lego.render.backend.single_threaded`), so that the same photos and settings give
     the same output bytes on every run (bit-reproducible; each step about 1.3x slower on 2 cores); by
     default the fit uses every thread and two runs differ within the run-to-run spread.
-    ``light_peak``: after the light-first warm-up, hold the fitted light's peak irradiance factor
-    ``ambient + sun / pi`` (what a white surface facing the sun reads) at this value, mean over the colour
-    channels, instead of the ambient where the warm-up left it (``refine(gauge_peak=...)``): the albedo in
-    units of that white surface. Opt-in (1.0 measured in docs/reconstruct.md); needs the light-first
-    schedule's gauge, so not with ``light_first=False`` or ``smooth_fit``."""
+    ``light_peak``: after the light-first warm-up, the fitted light's peak irradiance factor
+    ``ambient + sun / pi`` (what a white surface facing the sun reads) is held at this value, mean over
+    the colour channels (``refine(gauge_peak=...)``), and raised where more than 1 % of the face would
+    need an albedo over 0.95 (``albedo_cap``): the albedo in units of that white surface. None: the
+    default, 1.0 (:data:`.photometric.LIGHT_FIRST`); ``"warmup"``: the scale where the warm-up left the
+    ambient (the default until 25 December). An explicit value needs the light-first schedule's gauge,
+    so not with ``light_first=False`` or ``smooth_fit`` (which have gauges of their own)."""
     import math
 
     import torch
@@ -119,15 +127,23 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
 
     if res is None:
         res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
-    refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
+    base = dict(LIGHT_FIRST) if light_first else {}
+    if smooth_fit:  # its own gauge (the ambient at ambient0 from the first step), which the peak cannot share
+        base = {k: v for k, v in base.items() if k not in ("gauge_peak", "albedo_cap")}
+    refine_kw = {**base, **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
     if light_peak is not None:
         g = refine_kw.get("gauge", False)
-        if not (isinstance(light_peak, (int, float)) and math.isfinite(light_peak) and light_peak > 0):
-            raise ReconstructError(f"light peak: a positive number, not {light_peak!r}")
+        if not (light_peak == "warmup" or (isinstance(light_peak, (int, float)) and not isinstance(light_peak, bool)
+                                           and math.isfinite(light_peak) and light_peak > 0)):
+            raise ReconstructError(f"light peak: a positive number or 'warmup', not {light_peak!r}")
         if isinstance(g, bool) or not 0.0 < g < 1.0:
-            raise ReconstructError("light peak: it replaces the light-first schedule's gauge, so it cannot be used "
+            raise ReconstructError("light peak: it is the light-first schedule's gauge, so it cannot be set "
                                    "with the one-stage schedule (--no-light-first) or with --smooth-fit")
-        refine_kw["gauge_peak"] = float(light_peak)
+        if light_peak == "warmup":
+            refine_kw.pop("gauge_peak", None)
+            refine_kw.pop("albedo_cap", None)
+        else:
+            refine_kw["gauge_peak"] = float(light_peak)
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
     t_detect = time.perf_counter() - t0
@@ -183,8 +199,9 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     if at_limit > ALBEDO_LIMIT_NOTE:
         notes[str(photos[0].path)].append(
             f"the albedo is at its upper limit (1.0) on {100 * at_limit:.1f} % of the face: the photo is brighter "
-            "than the fitted light allows" + (f" (--light-peak {light_peak:g}: a larger value, or the default, "
-                                             "leaves it room)" if light_peak is not None else ""))
+            "than the fitted light allows" + (" (the default --light-peak raises the light instead)"
+                                             if refine_kw.get("gauge_peak") is not None
+                                             and refine_kw.get("albedo_cap") is None else ""))
     write_obj(out / "mesh.obj", v_fit, uvs, "albedo.png")
     write_obj(out / "neutral.obj", v_neu, uvs, "albedo.png")
     write_albedo(out / "albedo.png", fit.albedo)

@@ -125,9 +125,10 @@ def test_same_camera_needs_one_photo_size(tmp_path, capsys, astronaut):
 @pytest.mark.parametrize("extra,what", [(["--light-peak", "0"], "a positive number"),
                                         (["--light-peak", "nan"], "a positive number"),
                                         (["--light-peak", "1", "--no-light-first"], "one-stage schedule"),
-                                        (["--light-peak", "1", "--smooth-fit"], "--smooth-fit")])
+                                        (["--light-peak", "1", "--smooth-fit"], "--smooth-fit"),
+                                        (["--light-peak", "warmup", "--no-light-first"], "one-stage schedule")])
 def test_light_peak_refused_where_it_cannot_hold(tmp_path, capsys, astronaut, extra, what):
-    """``--light-peak`` replaces the light-first schedule's fractional gauge: a non-positive value, or a
+    """``--light-peak`` sets the light-first schedule's fractional gauge: a non-positive value, or a
     schedule without that gauge, is one line before any work, nothing written."""
     p = tmp_path / "a.png"
     Image.fromarray(astronaut).save(p)

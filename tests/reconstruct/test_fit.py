@@ -433,6 +433,27 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     for bad in (dict(gauge=True, gauge_peak=1.0), dict(gauge=0.5, gauge_peak=0.0), dict(gauge=0.5, gauge_peak=float("nan"))):
         with pytest.raises(ValueError, match="gauge_peak"):
             refine(m, s, [crop], [lm], init, iters=2, **kw, **bad)
+    # albedo_cap: a peak of 0.3 asks for an albedo over 1 (the photo's skin reads about 0.4-0.6); the cap
+    # raises the peak instead, until at most ALBEDO_CAP_SHARE of the face tile is above it
+    from mi_lego.reconstruct.photometric import ALBEDO_CAP_SHARE
+
+    low = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, gauge_peak=0.3, **kw)
+    capped = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, gauge_peak=0.3, albedo_cap=0.95, **kw)
+    np.testing.assert_allclose(float((low.ambient[0] + low.sun[0] / math.pi).mean()), 0.3, rtol=1e-5)
+    face_low = low.albedo[:, :low.albedo.shape[1] // 2].max(-1)
+    assert (face_low >= 0.995).mean() > 0.05  # clipped without the cap
+    capped_peak = float((capped.ambient[0] + capped.sun[0] / math.pi).mean())
+    assert capped_peak > 0.45, capped_peak
+    face = capped.albedo[:, :capped.albedo.shape[1] // 2].max(-1)
+    assert np.quantile(face, 1 - ALBEDO_CAP_SHARE) <= 0.95 + 0.02, np.quantile(face, 1 - ALBEDO_CAP_SHARE)
+    # a cap that no texel reaches changes nothing
+    same = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, gauge_peak=1.0, albedo_cap=1.0, **kw)
+    if np.quantile(peak.albedo[:, :peak.albedo.shape[1] // 2].max(-1), 1 - ALBEDO_CAP_SHARE) < 1.0:
+        np.testing.assert_allclose(same.albedo, peak.albedo, atol=1e-4)  # two runs: float reordering only
+    for bad in (dict(gauge=0.5, albedo_cap=0.9), dict(gauge=0.5, gauge_peak=1.0, albedo_cap=0.0),
+                dict(gauge=0.5, gauge_peak=1.0, albedo_cap=float("nan"))):
+        with pytest.raises(ValueError, match="albedo_cap"):
+            refine(m, s, [crop], [lm], init, iters=2, **kw, **bad)
 
 
 def test_scene_backward_only_for_the_inputs_asked(setup):

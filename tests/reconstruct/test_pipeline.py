@@ -180,25 +180,41 @@ def test_albedo_at_limit_counts_the_face_tile():
 
 
 def test_cli_reconstruct_light_peak_holds_the_peak_irradiance(tmp_path, capsys):
-    """--light-peak E: the record's refine settings carry ``gauge_peak`` E, and the fitted light's peak
-    irradiance factor ambient + sun / pi ends with its mean over the colour channels at E. Far too
-    low an E for the photo (0.3) clips the albedo, and the record and the CLI say so."""
+    """--light-peak E: the record's refine settings carry ``gauge_peak`` E and the albedo cap. Far too
+    low an E for the photo (0.3) would clip the albedo: the cap raises the light's peak irradiance factor
+    ambient + sun / pi instead, and nothing clips. Without the cap (a library caller's ``albedo_cap``
+    None) the peak ends at E, the albedo clips, and the record says so. ``warmup``: no peak held."""
     from PIL import Image
 
     from mi_lego.cli import main
+    from mi_lego.reconstruct.pipeline import reconstruct
 
     photo = tmp_path / "astronaut.png"
     Image.fromarray(skimage_data.astronaut()).save(photo)
-    out = tmp_path / "out"
-    args = ["reconstruct", str(photo), "--out", str(out), "--quiet", "--min-eye-px", "40", "--iters", "6",
-            "--lm-iters", "20", "--res", "32", "--spp", "1", "--light-peak", "0.3"]
-    assert main(args) == 0, capsys.readouterr().err
-    printed = capsys.readouterr().out
-    rec = json.loads((out / "reconstruction.json").read_text())
-    assert rec["settings"]["refine"]["gauge_peak"] == 0.3
-    light = rec["lighting"][0]
-    peak = np.asarray(light["ambient_rgb"]) + np.asarray(light["sun_irradiance_rgb"]) / np.pi
-    assert abs(float(peak.mean()) - 0.3) < 1e-4, peak
-    assert rec["metrics"]["albedo_at_limit"] > 0.02
+    small = ["--quiet", "--min-eye-px", "40", "--iters", "6", "--lm-iters", "20", "--res", "32", "--spp", "1"]
+
+    def peak_of(rec):
+        light = rec["lighting"][0]
+        return float((np.asarray(light["ambient_rgb"]) + np.asarray(light["sun_irradiance_rgb"]) / np.pi).mean())
+
+    assert main(["reconstruct", str(photo), "--out", str(tmp_path / "capped"), *small, "--light-peak", "0.3"]) == 0, \
+        capsys.readouterr().err
+    capsys.readouterr()
+    rec = json.loads((tmp_path / "capped" / "reconstruction.json").read_text())
+    assert rec["settings"]["refine"]["gauge_peak"] == 0.3 and rec["settings"]["refine"]["albedo_cap"] == 0.95
+    assert peak_of(rec) > 0.45, peak_of(rec)  # raised
+    capped = rec["metrics"]["albedo_at_limit"]
+
+    rec = reconstruct([photo], tmp_path / "clipped", min_eye_px=40, iters=6, lm_iters=20, res=32, spp=1,
+                      progress=False, light_peak=0.3, refine_kw={"albedo_cap": None})
+    assert abs(peak_of(rec) - 0.3) < 1e-4, peak_of(rec)
+    # (the albedo-only polish after the fit, light held, is not capped: at this tiny size its 20
+    # steps still push a few texels to the limit; the portraits' full fits end at 0-0.01 %)
+    assert rec["metrics"]["albedo_at_limit"] > max(0.02, 3 * capped), (rec["metrics"]["albedo_at_limit"], capped)
     note = [n for n in rec["notes"][str(photo)] if "upper limit" in n]
-    assert len(note) == 1 and "--light-peak 0.3" in note[0] and "upper limit" in printed
+    assert len(note) == 1 and "the default --light-peak raises the light" in note[0], note
+
+    assert main(["reconstruct", str(photo), "--out", str(tmp_path / "warm"), *small, "--light-peak", "warmup"]) == 0
+    rec = json.loads((tmp_path / "warm" / "reconstruction.json").read_text())
+    assert "gauge_peak" not in rec["settings"]["refine"] and "albedo_cap" not in rec["settings"]["refine"]
+    assert rec["settings"]["refine"]["gauge"] == 0.34
