@@ -403,8 +403,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     warm-up left it). ``albedo_cap`` (with ``gauge_peak``): whenever, after a gauge step, more than
     :data:`ALBEDO_CAP_SHARE` of the face tile's texels have a channel above ``albedo_cap``, raise the held
     peak until they do not (the light x s, the albedo / s; never lowered): a photo brighter than the
-    peak assumes then gets a brighter light instead of a clipped albedo. ``polish_iters``: after the fit, that many steps of the albedo alone (shape, pose
-    and light held) with smoothness ``polish_smooth``: the fit runs against a smooth albedo, which
+    peak assumes then gets a brighter light instead of a clipped albedo. ``polish_iters``: after the fit,
+    that many steps of the albedo alone (shape, pose and light held) with smoothness ``polish_smooth``
+    (the cap does not act there): the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none);
     ``polish_sym``: the polish's symmetry weight (None: ``w_sym``).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
@@ -413,9 +414,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     ``point_weights``: None, or P arrays (68,) multiplying the landmark term's weights per photo (as in
     :func:`.landmark_fit.fit_landmarks`). ``albedo0``: float (*TEX_SHAPE, 3) linear albedo to start from
     (None: the photos' mean skin colour); with ``lr_tex=0`` it is held (the validation's oracle).
-    :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up and the direction
-    search on, :data:`SMOOTH_FIT` (``--smooth-fit``) the gauge and the polish; measured on the tuning
-    and validation faces and the portraits in docs/reconstruct.md."""
+    :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up, the direction
+    search, the gauge with the peak at 1 and the albedo cap on, :data:`SMOOTH_FIT` (``--smooth-fit``)
+    the gauge and the polish; measured on the tuning and validation faces and the portraits in
+    docs/reconstruct.md."""
     from .landmark_fit import EXPRESSION_PRIOR, ContourSlider
     from .scene import PhotoScene
 
@@ -596,8 +598,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     # a bright photo: the fixed peak would need an albedo over 1, which the clamp cuts
                     # (Grace Hopper at peak 1: 6 % of the face tile at the limit); raise the peak instead.
                     # Before the clamp, so the gauge's first step can move straight to the needed peak
-                    q = float(torch.quantile(tex[:, :W2].amax(-1).flatten(),
-                                             1.0 - ALBEDO_CAP_SHARE))
+                    q = float(torch.quantile(tex[:, :W2].amax(-1).flatten(), 1.0 - ALBEDO_CAP_SHARE))
                     if q > albedo_cap:
                         s_up = q / albedo_cap
                         amb.mul_(s_up)
