@@ -275,7 +275,7 @@ def main() -> int:
                     help="photos with holes at the eyes and mouth (the validation photos before 22 December)")
     ap.add_argument("--seed-identity", type=int, default=8000,
                     help="faces (identity seed; expressions seed + 1, albedo seed + k): 8000 is the validation "
-                         "set, use other seeds to tune")
+                         "set, 8300 a second one (first run 25 December), 8100 and 8200 tuning sets")
     ap.add_argument("--oracle-albedo", choices=("true", "blur", "tone"),
                     help="diagnostic: the fit starts from the true albedo (true), it blurred by 6 texels (blur) or "
                          "its median tone (tone), and holds it")
