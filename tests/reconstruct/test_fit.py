@@ -448,8 +448,9 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     assert np.quantile(face, 1 - ALBEDO_CAP_SHARE) <= 0.95 + 0.02, np.quantile(face, 1 - ALBEDO_CAP_SHARE)
     # a cap that no texel reaches changes nothing
     same = refine(m, s, [crop], [lm], init, iters=6, gauge=0.5, gauge_peak=1.0, albedo_cap=1.0, **kw)
-    if np.quantile(peak.albedo[:, :peak.albedo.shape[1] // 2].max(-1), 1 - ALBEDO_CAP_SHARE) < 1.0:
-        np.testing.assert_allclose(same.albedo, peak.albedo, atol=1e-4)  # two runs: float reordering only
+    assert np.quantile(peak.albedo[:, :peak.albedo.shape[1] // 2].max(-1), 1 - ALBEDO_CAP_SHARE) < 1.0
+    np.testing.assert_allclose(same.albedo, peak.albedo, atol=1e-4)  # two runs: float reordering only
+    np.testing.assert_allclose(same.ambient, peak.ambient, rtol=1e-4)
     for bad in (dict(gauge=0.5, albedo_cap=0.9), dict(gauge=0.5, gauge_peak=1.0, albedo_cap=0.0),
                 dict(gauge=0.5, gauge_peak=1.0, albedo_cap=float("nan"))):
         with pytest.raises(ValueError, match="albedo_cap"):
