@@ -62,7 +62,10 @@ LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "di
 #: 0.391 -> 0.410 (0.373-0.395 over the default's runs); so not the default (docs/reconstruct.md).
 #: ``refine(albedo_cap=...)``: the share of the face tile's texels allowed above the cap.
 ALBEDO_CAP_SHARE = 0.01
-SMOOTH_FIT = {"gauge": True, "w_smooth": 80.0, "polish_iters": 20, "polish_smooth": 20.0}
+#: Its gauge holds the ambient at ``ambient0`` from the first step, so it switches the peak and the cap of
+#: :data:`LIGHT_FIRST`, which need a fractional gauge, off.
+SMOOTH_FIT = {"gauge": True, "gauge_peak": None, "albedo_cap": None, "w_smooth": 80.0, "polish_iters": 20,
+              "polish_smooth": 20.0}
 SMOOTH_FIT_RES = 256
 #: Weight of the landmark term in the photometric fit (0.15 from 17 to 22 December). With the
 #: stronger expression prior (:data:`.landmark_fit.EXPRESSION_PRIOR`) the photo can be trusted more

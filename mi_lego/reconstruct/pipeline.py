@@ -127,10 +127,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
 
     if res is None:
         res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
-    base = dict(LIGHT_FIRST) if light_first else {}
-    if smooth_fit:  # its own gauge (the ambient at ambient0 from the first step), which the peak cannot share
-        base = {k: v for k, v in base.items() if k not in ("gauge_peak", "albedo_cap")}
-    refine_kw = {**base, **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
+    refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
     if light_peak is not None:
         g = refine_kw.get("gauge", False)
         if not (light_peak == "warmup" or (isinstance(light_peak, (int, float)) and not isinstance(light_peak, bool)

@@ -218,3 +218,19 @@ def test_cli_reconstruct_light_peak_holds_the_peak_irradiance(tmp_path, capsys):
     rec = json.loads((tmp_path / "warm" / "reconstruction.json").read_text())
     assert "gauge_peak" not in rec["settings"]["refine"] and "albedo_cap" not in rec["settings"]["refine"]
     assert rec["settings"]["refine"]["gauge"] == 0.34
+
+
+def test_smooth_fit_keeps_its_own_gauge(tmp_path):
+    """``smooth_fit`` overrides the default schedule's peak and cap (they need a fractional gauge):
+    the fit runs, and its gauge holds the mean ambient at ``ambient0`` (0.45) from the first step."""
+    from PIL import Image
+
+    from mi_lego.reconstruct.pipeline import reconstruct
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(skimage_data.astronaut()).save(photo)
+    rec = reconstruct([photo], tmp_path / "out", min_eye_px=40, iters=6, lm_iters=20, res=32, spp=1,
+                      progress=False, smooth_fit=True)
+    refine = rec["settings"]["refine"]
+    assert refine["gauge"] is True and refine["gauge_peak"] is None and refine["albedo_cap"] is None
+    assert abs(float(np.mean(rec["lighting"][0]["ambient_rgb"])) - 0.45) < 1e-4
