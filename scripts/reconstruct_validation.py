@@ -36,7 +36,10 @@ results/reconstruct_validation_plain.{md,json}; `--quick` for a 2-case smoke run
 reuse the rendered photos between runs, `--light-peak E` for another peak of the scale convention of
 `reconstruct(light_peak=...)`, which writes results/reconstruct_validation_peak.{md,json}, and
 `--light-peak warmup` for the scale where the warm-up left the light, the default until 25 December,
-which writes results/reconstruct_validation_warmup.{md,json}).
+which writes results/reconstruct_validation_warmup.{md,json}; `--light-colour free` for six free light
+channels instead of one colour for the ambient and the sun, the default until 25 December, which adds
+`_free` to the file names). A photo whose dlib points reconstruct leaves out (unstable: the landmark
+check of 25 December) is shown in the views column; the case is scored on the photos it fitted.
 
 `--oracle-albedo true|blur|tone` is a diagnostic, not a method: the photometric fit starts from the
 case's true albedo (or that albedo blurred by 6 texels, or its median skin tone everywhere) and
@@ -131,13 +134,15 @@ def ciede(a_lin: np.ndarray, b_lin: np.ndarray) -> np.ndarray:
     return colour.delta_E(lab(a_lin), lab(b_lin), method="CIE 2000")
 
 
-def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=256, truth=None):
+def relight_scores(cache, model, uvs, truth_v, truth_alb, fit_v, fit_alb, size=256, truth=None, scale=False):
     """Relit PSNR / SSIM of ``fit_v`` + ``fit_alb`` against the truth under NOVEL_LIGHT; ``truth``: the
-    truth's relit render from an earlier call (it is the same for every fit of one case)."""
+    truth's relit render from an earlier call (it is the same for every fit of one case). ``fit_v`` is
+    placed by a rigid alignment to ``truth_v`` on the face region (``scale``: a similarity alignment,
+    which takes out the size that one photo cannot decide)."""
     from skimage.metrics import structural_similarity
 
-    _, (s, R, t) = align(fit_v[:NARROW], truth_v[:NARROW], scale=False)
-    fit_all = (R @ fit_v.T).T + t
+    _, (s, R, t) = align(fit_v[:NARROW], truth_v[:NARROW], scale=scale)
+    fit_all = s * (R @ fit_v.T).T + t
 
     def relit(v, alb, t_ref=None):
         return render_photo(cache, model, uvs, alb, np.zeros(model.n_identity), np.zeros(model.n_expression),
@@ -287,6 +292,10 @@ def main() -> int:
                          "(default 1, with the albedo cap; writes results/reconstruct_validation_peak.{md,json}); "
                          "'warmup': the scale where the warm-up left it, the default until 25 December "
                          "(results/reconstruct_validation_warmup.{md,json})")
+    ap.add_argument("--light-colour", choices=("shared", "free"),
+                    help="reconstruct(light_colour=...): 'free' for six free light channels, the default until 25 "
+                         "December (writes results/reconstruct_validation_free.{md,json}); default: the schedule's "
+                         "(one colour for the ambient and the sun)")
     ap.add_argument("--refine-kw", default="{}",
                     help="JSON keyword arguments for photometric.refine (tuning); keys 'lm_X' go to "
                          "landmark_fit.fit_landmarks as X (e.g. lm_w_exp), 'spp', 'lm_iters', 'freeze_gaze', "
@@ -297,7 +306,8 @@ def main() -> int:
         args.out = str(REPO / "results" / ("reconstruct_validation" + ("" if args.light_first else "_plain")
                                            + ("_smooth" if args.smooth_fit else "")
                                            + ("" if args.light_peak is None else
-                                              "_warmup" if args.light_peak == "warmup" else "_peak")))
+                                              "_warmup" if args.light_peak == "warmup" else "_peak")
+                                           + ("_free" if args.light_colour == "free" else "")))
     if args.iters is None:
         args.iters = LIGHT_FIRST_ITERS if args.light_first else DEFAULT_ITERS
     if args.iters_multi is None:  # two thirds for three photos (the 5-minute budget)
@@ -339,7 +349,8 @@ def main() -> int:
                               res=kw.pop("res", None), progress=False, **own, smooth_fit=args.smooth_fit, model=model, lm_offsets=not args.no_offsets,
                               refine_kw=kw, lm_kw=lm_kw, same_camera=c.get("same", False),
                               same_expression=c.get("same", False), light_first=args.light_first,
-                              deterministic=args.deterministic, light_peak=args.light_peak)
+                              deterministic=args.deterministic, light_peak=args.light_peak,
+                              light_colour=args.light_colour)
         except Exception as e:  # report a failed case plainly, keep going
             row.update(error=f"{type(e).__name__}: {e}")
             rows.append(row)
@@ -347,6 +358,9 @@ def main() -> int:
             continue
         row["time_s"] = time.perf_counter() - t0
         row["res"] = rec["settings"]["res"]
+        # photos reconstruct left out (dlib's points unstable): the truths of the fitted ones, in order
+        row["left_out"] = [Path(lo["photo"]).name for lo in rec["left_out"]]
+        truths = [tr for p_, tr in zip(paths, truths) if str(p_) in rec["photos"]]
         ident = torch.tensor(rec["identity"], dtype=torch.float32)
         exf = torch.tensor([[e[n] for n in model.expression_names] for e in rec["expression"]], dtype=torch.float32)
         with torch.no_grad():
@@ -406,8 +420,12 @@ def main() -> int:
         rl, (sa, sb, m), truth_relit = relight_scores(cache, model, uvs, v_true, alb, v_fit, alb_fit)
         row["relit"] = rl
         # what limits relighting: the fitted mesh with the true albedo, the true mesh with the fitted one
-        for key, (v_, a_) in (("relit_true_albedo_psnr_db", (v_fit, alb)), ("relit_true_mesh_psnr_db", (v_true, alb_fit))):
-            sc = relight_scores(cache, model, uvs, v_true, alb, v_, a_, truth=truth_relit)[0]
+        # and the fitted mesh at the true size (a similarity alignment): what the size / distance
+        # ambiguity of one photo costs in relighting
+        for key, (v_, a_, sc_) in (("relit_true_albedo_psnr_db", (v_fit, alb, False)),
+                                   ("relit_true_mesh_psnr_db", (v_true, alb_fit, False)),
+                                   ("relit_scaled_psnr_db", (v_fit, alb_fit, True))):
+            sc = relight_scores(cache, model, uvs, v_true, alb, v_, a_, truth=truth_relit, scale=sc_)[0]
             row[key], row[key.replace("_db", "_gain_db")] = sc["psnr_db"], sc["psnr_gain_db"]
         row["photo_psnr_mask_db"] = [m_["psnr_mask_db"] for m_ in rec["metrics"]["photometric"]]
         rows.append(row)
@@ -420,7 +438,7 @@ def main() -> int:
            "settings": {"iters": args.iters, "res": rows_res(rows), "smooth_fit": bool(args.smooth_fit), "iters_multi": args.iters_multi, "seed_identity": S,
                         "seed_expression": S + 1, "refine_kw": json.loads(args.refine_kw),
                         "oracle_albedo": args.oracle_albedo, "deterministic": bool(args.deterministic),
-                        "light_peak": args.light_peak,
+                        "light_peak": args.light_peak, "light_colour": args.light_colour,
                         "photo": f"{SIZE} px, fov {FOV:g} deg, distance {DIST:g}, 64 spp, JPEG q88",
                         "landmark_offsets": not args.no_offsets, "photo_cache": bool(args.photo_cache),
                         "photo_interior": not args.no_interior,
@@ -464,6 +482,8 @@ def summarise(rows):
         s["relit_psnr_db_mean"] = float(np.mean([r["relit"]["psnr_db"] for r in ok]))
         s["relit_psnr_gain_db_mean"] = float(np.mean([r["relit"]["psnr_gain_db"] for r in ok]))
         s["landmark_pct_eye_mean"] = float(np.mean([r["landmark_pct_eye"] for r in ok]))
+        if all("relit_scaled_psnr_db" in r for r in ok):  # a diagnostic, not a target
+            s["relit_scaled_psnr_db_mean"] = float(np.mean([r["relit_scaled_psnr_db"] for r in ok]))
     s["pass"] = {"vertex_1view": s.get("vertex_pct_1view_mean", 1e9) <= TARGETS["vertex_pct_1view"],
                  "vertex_3views": s.get("vertex_pct_3views_mean", 1e9) <= TARGETS["vertex_pct_3views"],
                  "relit_psnr": s.get("relit_psnr_db_mean", -1) >= TARGETS["relit_psnr_db"],
@@ -486,6 +506,7 @@ def markdown(rec) -> str:
          + (f"; **oracle: the fit given the {rec['settings']['oracle_albedo']} albedo, held** (a diagnostic, not a method)"
             if rec["settings"].get("oracle_albedo") else "")
          + (f"; `--refine-kw {json.dumps(rec['settings']['refine_kw'])}`" if rec["settings"].get("refine_kw") else "")
+         + (f"; **`--light-colour {rec['settings']['light_colour']}`**" if rec["settings"].get("light_colour") else "")
          + (f"; **`--light-peak {rec['settings']['light_peak']}`** ("
             + ("the scale where the warm-up left the light, the default until 25 December"
                if rec["settings"]["light_peak"] == "warmup" else "the light's peak irradiance held at that value "
@@ -507,24 +528,29 @@ def markdown(rec) -> str:
         if "error" in r:
             L.append(f"| {r['case']} | {r['views']} | {r['clutter']} | FAILED: {r['error']} |||||||||||")
             continue
-        L.append(f"| {r['case']} | {len(r['views'])} | {'yes' if r['clutter'] else 'no'} | {r['vertex_pct']:.2f} | "
+        nv = f"{len(r['views'])}" + (f" ({len(r['left_out'])} left out)" if r.get("left_out") else "")
+        L.append(f"| {r['case']} | {nv} | {'yes' if r['clutter'] else 'no'} | {r['vertex_pct']:.2f} | "
                  f"{r['vertex_pct_with_scale']:.2f} | {r['vertex_pct_raw']:.2f} | {r['expression_mae']:.3f} | "
                  f"{r['albedo_de2000']:.1f} ({r['albedo_de2000_gain']:.1f}) | {r['relit']['psnr_db']:.1f} "
                  f"({r['relit']['psnr_gain_db']:.1f}) | {r['relit']['ssim']:.3f} | {r['landmark_pct_eye']:.2f} | "
                  f"{r['dlib_vs_truth_pct_eye']:.2f} | {r['focal_fit_px']:.0f} / {r['focal_true_px']:.0f} | "
                  f"{r['time_s']:.0f} |")
     L += ["", "What limits relighting and the landmarks: the relit PSNR with one of the two fitted parts replaced "
-          "by the truth, and the landmark reprojection split into the jaw contour (0-16) and the inner 51 points.", "",
-          "| case | relit PSNR dB (gain) | with the true albedo | with the true mesh | landmarks % IOD | contour | inner "
-          "| sun direction error deg | sun / ambient, fit (true) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "by the truth, or with the fitted mesh scaled to the true size (a similarity alignment instead of the "
+          "rigid one: what one photo's size / distance ambiguity costs), and the landmark reprojection split "
+          "into the jaw contour (0-16) and the inner 51 points.", "",
+          "| case | relit PSNR dB (gain) | with the true albedo | with the true mesh | at the true size | landmarks % IOD "
+          "| contour | inner | sun direction error deg | sun / ambient, fit (true) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     lum = lambda x: float(np.mean(x))  # noqa: E731
     for r in rec["cases"]:
         if "error" not in r and "relit_true_albedo_psnr_db" in r:
             g = lambda k: f" ({r[k]:.1f})" if k in r else ""  # noqa: E731
             L.append(f"| {r['case']} | {r['relit']['psnr_db']:.1f} ({r['relit']['psnr_gain_db']:.1f}) | "
                      f"{r['relit_true_albedo_psnr_db']:.1f}{g('relit_true_albedo_psnr_gain_db')} | "
-                     f"{r['relit_true_mesh_psnr_db']:.1f}{g('relit_true_mesh_psnr_gain_db')} | {r['landmark_pct_eye']:.2f} | "
+                     f"{r['relit_true_mesh_psnr_db']:.1f}{g('relit_true_mesh_psnr_gain_db')} | "
+                     + (f"{r['relit_scaled_psnr_db']:.1f}{g('relit_scaled_psnr_gain_db')}" if "relit_scaled_psnr_db" in r
+                        else "-") + f" | {r['landmark_pct_eye']:.2f} | "
                      f"{r['landmark_pct_eye_contour']:.2f} | {r['landmark_pct_eye_inner']:.2f} | "
                      f"{r['sun_angle_deg']:.1f} | {lum(r['sun_fit_rgb']):.2f} / {lum(r['ambient_fit_rgb']):.2f} "
                      f"({r['sun_true']:.2f} / {r['ambient_true']:.2f}) |")
@@ -565,6 +591,10 @@ def markdown(rec) -> str:
           f"{s.get('relit_psnr_gain_db_mean', float('nan')):.1f} dB | {yn[s['pass'].get('relit_psnr_gain', False)]} |",
           f"| landmark reprojection <= {t['landmark_pct_eye']} % IOD (mean of every case) | {s.get('landmark_pct_eye_mean', float('nan')):.2f} % "
           f"| {yn[s['pass']['landmarks']]} |", ""]
+    if "relit_scaled_psnr_db_mean" in s:
+        L += [f"Not a target: the relit PSNR with the fitted mesh at the true size (similarity-aligned; the size "
+              f"one photo cannot decide taken out) is {s['relit_scaled_psnr_db_mean']:.1f} dB (mean of every case), "
+              f"against {s.get('relit_psnr_db_mean', float('nan')):.1f} dB rigidly aligned.", ""]
     if s["failed_cases"]:
         L.append(f"Failed cases: {', '.join(s['failed_cases'])}.")
     L += ["Vertex % = mean vertex distance / 2.0 (the normalised frame's bounding-box diagonal) x 100 on ICT's "

@@ -29,6 +29,10 @@ def register(sub) -> None:
                         "white surface facing the sun reads) at E, raised where the face would need an albedo over "
                         "0.95, so that the albedo is in units of that surface (default 1; 'warmup': the scale where "
                         "the warm-up left the light, the default until 25 December; docs/reconstruct.md)")
+    p.add_argument("--light-colour", choices=("shared", "free"),
+                   help="'shared': each photo's ambient and sun light are one colour (the light-first default since "
+                        "25 December); 'free': a colour each, six free channels (the default before, and the "
+                        "one-stage schedule's; its ambient / sun split drifts to opposite colour casts on real photos)")
     p.add_argument("--lm-iters", type=int, default=300, help="landmark-fit iterations")
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the fitting renders")
     p.add_argument("--same-camera", action="store_true",
@@ -65,7 +69,10 @@ def run(args) -> int:
                     lm_offsets=not args.no_landmark_offsets, same_camera=args.same_camera,
                     same_expression=args.same_expression, light_first=args.light_first,
                     smooth_fit=args.smooth_fit, slide_contour=args.slide_contour,
-                    check_contour=args.contour_check, deterministic=args.deterministic, light_peak=args.light_peak)
+                    check_contour=args.contour_check, deterministic=args.deterministic, light_peak=args.light_peak,
+                    light_colour=args.light_colour)
+    for lo in r["left_out"]:
+        print(f"note: {lo['photo']}: {lo['note']}")
     for path, notes in r["notes"].items():
         for n in notes:
             print(f"note: {path}: {n}")

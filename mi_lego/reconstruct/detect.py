@@ -23,12 +23,20 @@ LANDMARK_FILE = "shape_predictor_68_face_landmarks.dat"
 #: the face measured at most 5.1 there, the five it put on a background bar 19-26 (and 9.9 for the
 #: one beside them); the portraits at most 3.1. Only runs of two or more neighbouring points count.
 OFF_SKIN = 8.0
+#: :meth:`LandmarkDetector.spread` (fraction of the eye distance) above which dlib's 68 points are
+#: taken as a failed fit of its shape model rather than a face (25 December, third session): on the
+#: 33 synthetic validation photos of identity seeds 8000-8400 the sound detections measured 0.8-5.3 %,
+#: the one failure (seed 8400, face 2 turned 25 degrees: its points collapsed around the nose, 42 % of
+#: the eye distance off) 9.6 %, and the astronaut's second, false face 28.6 %. Chosen after seeing
+#: that failure: no photo was held out for it.
+UNSTABLE_SPREAD = 0.07
 
 
 @dataclass
 class Detection:
     """One face in a photo: ``landmarks`` float64 (68, 2) pixel (x, y); ``box`` (x0, y0, x1, y1);
-    ``n_faces`` found in the photo, ``index`` of the one taken (0 = largest), ``eye_px``."""
+    ``n_faces`` found in the photo, ``index`` of the one taken (0 = largest), ``eye_px``; ``spread``:
+    :meth:`LandmarkDetector.spread` (fraction of the eye distance; 0: not measured)."""
 
     landmarks: np.ndarray
     box: tuple[int, int, int, int]
@@ -36,6 +44,12 @@ class Detection:
     index: int
     eye_px: float
     score: float
+    spread: float = 0.0
+
+    @property
+    def unstable(self) -> bool:
+        """dlib's points move more than :data:`UNSTABLE_SPREAD` when the box moves a little."""
+        return self.spread > UNSTABLE_SPREAD
 
 
 def eye_distance(lm: np.ndarray) -> float:
@@ -114,9 +128,31 @@ class LandmarkDetector:
         return sorted(out, key=lambda b: (-(b[0][2] - b[0][0]) * (b[0][3] - b[0][1]), -b[1]))
 
     def landmarks(self, rgb: np.ndarray, box) -> np.ndarray:
-        r = self._dlib.rectangle(*[int(v) for v in box])
+        """dlib's 68 points float64 (68, 2) px in ``rgb`` uint8 (H, W, 3) for the face ``box`` (x0, y0, x1, y1)."""
+        r = self._dlib.rectangle(*[int(round(v)) for v in box])
         s = self.predictor(np.ascontiguousarray(rgb, dtype=np.uint8), r)
         return np.array([[p.x, p.y] for p in s.parts()], dtype=np.float64)
+
+    def spread(self, rgb: np.ndarray, box, shift: float = 0.08, scale: float = 0.08) -> float:
+        """How far dlib's points move when the face box moves a little (fraction of the eye distance):
+        the points predicted from 27 boxes (the centre moved by 0 and +-``shift`` box widths in x and
+        y, the width times 1 and 1 +- ``scale``), each point's median distance to the 27 predictions'
+        per-point median, the median over the 68 points, over the median shape's eye distance. A
+        sound detection moves little; where the shape model's fit failed (points collapsed or on
+        something that is not a face) the answer jumps with the box (:data:`UNSTABLE_SPREAD`).
+        About 0.1 s."""
+        import itertools
+
+        x0, y0, x1, y1 = (float(v) for v in box)
+        cx, cy, w = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0
+        preds = []
+        for dx, dy, s in itertools.product((-shift, 0.0, shift), (-shift, 0.0, shift), (1 - scale, 1.0, 1 + scale)):
+            h = w * s / 2
+            preds.append(self.landmarks(rgb, (cx + dx * w - h, cy + dy * w - h, cx + dx * w + h, cy + dy * w + h)))
+        preds = np.stack(preds)
+        med = np.median(preds, 0)
+        d = np.median(np.linalg.norm(preds - med, axis=2), 0)
+        return float(np.median(d) / max(eye_distance(med), 1e-9))
 
     def detect(self, photo: Photo, face: int | None = None, min_eye_px: float = MIN_EYE_PX) -> Detection:
         """The face to reconstruct: ``face`` (0 = largest) or the largest one (``photo.notes`` says
@@ -141,4 +177,4 @@ class LandmarkDetector:
             raise ReconstructError(f"{name}: the face is too small: {eye:.0f} px between the eyes "
                                    f"(< {min_eye_px:g}); use a larger photo, or --min-eye-px {max(int(eye) - 1, 1)} "
                                    "to accept it")
-        return Detection(lm, tuple(int(v) for v in box), len(found), k, eye, score)
+        return Detection(lm, tuple(int(v) for v in box), len(found), k, eye, score, self.spread(photo.rgb, box))

@@ -52,8 +52,14 @@ TEX_SHAPE = (128, 256)
 #: left it, and raises that peak when more than 1 % of the face would need an albedo over 0.95 (a
 #: bright photo): held-out relit PSNR 28.8 -> 30.1 dB raw; Grace Hopper's ID[dlib] 0.355 -> 0.329
 #: (peak 1 without the cap: 0.39, her albedo clipped); docs/reconstruct.md, "The albedo cap".
+#: Since 25 December (third session) each photo's ambient and sun share one colour
+#: (``shared_light_colour``): with six free channels their split drifted to opposite casts on the
+#: portraits (Grace Hopper: ambient (0.51, 0.27, 0.89), sun (4.1, 5.2, 3.3); purple background, tinted
+#: albedo; now channel ratios 1.09 / 1.02 for the astronaut); tuning faces relit PSNR +0.11 / +0.15 dB
+#: raw, landmarks +0.02 % (docs/reconstruct.md, "One light colour").
 LIGHT_FIRST = {"warm_frac": 1 / 3, "lr_light": 0.08, "lr_light_after": 0.02, "dir_search_at": 0.5, "gauge": 0.34,
-               "gauge_peak": 1.0, "albedo_cap": 0.95, "polish_iters": 20, "polish_sym": 0.5}
+               "gauge_peak": 1.0, "albedo_cap": 0.95, "polish_iters": 20, "polish_sym": 0.5,
+               "shared_light_colour": True}
 #: ``reconstruct(smooth_fit=True)`` / ``--smooth-fit`` (22 December; opt-in): on top of the light-first
 #: schedule, the albedo / light gauge, albedo smoothness 80 (20) during the fit and 20 polish steps of
 #: the albedo alone at smoothness 20 after it, with 256 px fitting renders (:data:`SMOOTH_FIT_RES`).
@@ -377,8 +383,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, gauge_peak: float | None = None,
            albedo_cap: float | None = None, polish_iters: int = 0, polish_smooth: float = 20.0, polish_sym: float | None = None,
-           frozen_expr=(), slide_contour: bool = False, point_weights=None, albedo0: np.ndarray | None = None,
-           progress=None, seed: int = 0) -> PhotoFit:
+           shared_light_colour: bool = False, frozen_expr=(), slide_contour: bool = False, point_weights=None,
+           albedo0: np.ndarray | None = None, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
     ``relight_at`` in (0, 1): at that fraction of the iterations, re-estimate each photo's light direction
@@ -410,7 +416,10 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     that many steps of the albedo alone (shape, pose and light held) with smoothness ``polish_smooth``
     (the cap does not act there): the fit runs against a smooth albedo, which
     suits the light and the shape, and the polish gives back the photo's detail (0: none);
-    ``polish_sym``: the polish's symmetry weight (None: ``w_sym``).
+    ``polish_sym``: the polish's symmetry weight (None: ``w_sym``). ``shared_light_colour``: each
+    photo's ambient and sun share one colour (ambient = a c, sun = s c; c (3,) with mean 1, a and s
+    scalars) instead of six free channels, whose split between the two drifts to opposite colour casts
+    on real photos (an ambient / sun split per channel is all the photo's shading constrains).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
     expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
     landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`);
@@ -418,7 +427,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     :func:`.landmark_fit.fit_landmarks`). ``albedo0``: float (*TEX_SHAPE, 3) linear albedo to start from
     (None: the photos' mean skin colour); with ``lr_tex=0`` it is held (the validation's oracle).
     :data:`LIGHT_FIRST` (``mi-lego reconstruct``'s default) switches the warm-up, the direction
-    search, the gauge with the peak at 1 and the albedo cap on, :data:`SMOOTH_FIT` (``--smooth-fit``)
+    search, the gauge with the peak at 1, the albedo cap and one light colour on, :data:`SMOOTH_FIT` (``--smooth-fit``)
     the gauge and the polish; measured on the tuning and validation faces and the portraits in
     docs/reconstruct.md."""
     from .landmark_fit import EXPRESSION_PRIOR, ContourSlider
@@ -465,8 +474,22 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     # the mean skin colour of the photos under a unit-ish shading guess, unless an albedo is given
     tex0 = np.broadcast_to(np.clip(mean_col / 0.9, 0.02, 0.98), TEX_SHAPE + (3,)) if albedo0 is None else albedo0
     tex = torch.tensor(np.array(tex0, dtype=np.float32), dtype=torch.float32, requires_grad=True)
-    amb = torch.full((P, 3), float(ambient0), requires_grad=True)
-    sun = torch.full((P, 3), float(sun0), requires_grad=True)
+    # the light: strengths times a colour; free channels: (P, 3) strengths and a fixed white colour
+    # (x 1.0 is exact, so this is the six-channel light as it was); shared: (P, 1) strengths and a
+    # fitted colour (its mean over the channels held at 1 after every step)
+    n_ch = 1 if shared_light_colour else 3
+    amb_s = torch.full((P, n_ch), float(ambient0), requires_grad=True)
+    sun_s = torch.full((P, n_ch), float(sun0), requires_grad=True)
+    col = torch.ones((P, 3), requires_grad=shared_light_colour)
+
+    def lights() -> tuple[torch.Tensor, torch.Tensor]:
+        """Ambient and sun irradiance (P, 3) linear, before the clamp at 0."""
+        return amb_s * col, sun_s * col
+
+    def scale_lights_(k, divide: bool = False) -> None:
+        """Multiply (``divide``: divide) both lights by ``k`` (a scalar or (3,) per channel), in place."""
+        for t in ((col,) if shared_light_colour else (amb_s, sun_s)):
+            t.div_(k) if divide else t.mul_(k)
 
     targets = [torch.from_numpy(c.image) for c in crops]
     gam = [((t.clamp_min(0) + 1e-3) ** (1 / 2.2)) for t in targets]
@@ -488,7 +511,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         """Photo ``p``'s (offset) landmark points (68, 3) in camera space, from model-frame ``v`` (V, 3)."""
         return to_camera(v[model.landmarks] + d_lm, rvec[p], tvec[p])
 
-    groups = [{"params": [tex], "lr": lr_tex}, {"params": [amb, sun], "lr": lr_light},
+    groups = [{"params": [tex], "lr": lr_tex}, {"params": [amb_s, sun_s] + ([col] if shared_light_colour else []), "lr": lr_light},
               {"params": [rvec], "lr": 0.002}, {"params": [tvec], "lr": 0.004}]
     if fit_shape:
         groups.append({"params": [ident], "lr": 0.02})
@@ -537,8 +560,9 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                 v_now = model(ident[None], expr).expand(P, -1, -1)
                 for p in range(P):
                     vc, n = posed(v_now[p], p)
+                    amb, sun = lights()
 
-                    def photo_loss(d, p=p, vc=vc, n=n):
+                    def photo_loss(d, p=p, vc=vc, n=n, amb=amb, sun=sun):
                         scenes[p].set_sun(d)
                         img = torch.from_numpy(scenes[p].render_np(vc[src], n[src], tex.clamp(0.0, 1.0),
                                                                    amb[p].clamp_min(0), sun[p].clamp_min(0), seed=5))
@@ -554,6 +578,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             # albedo stays too smooth (astronaut photo PSNR 26.7 against 31.0 dB, docs/reconstruct.md)
             opt.state.pop(tex, None)
         verts = model(ident[None], expr).expand(P, -1, -1)  # (P, V, 3)
+        amb, sun = lights()
         total = 0.0
         for p in range(P):
             vc, n = posed(verts[p], p)
@@ -580,6 +605,11 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             expr.clamp_(0.0, 1.0)
             expr[:, list(frozen_expr)] = 0.0
             ident.clamp_(-4.0, 4.0)
+            if shared_light_colour:  # the colour's scale into the strengths (the lights unchanged)
+                c_mean = col.mean(1, keepdim=True).clamp_min(1e-6)
+                col.div_(c_mean)
+                amb_s.mul_(c_mean)
+                sun_s.mul_(c_mean)
             if gauge_from is not None and it >= gauge_from:
                 # albedo x k with the lights / k renders the same photo, in each colour channel: hold
                 # the ambient (its mean at ambient0 for gauge=True; each channel's mean over the
@@ -587,6 +617,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                 # scale with the albedo squared) cannot lower themselves by darkening the albedo and
                 # brightening the light, nor, with only the mean held, by trading one channel's light
                 # against another's (Grace Hopper's photo: green ambient 0.40 -> 0.05)
+                amb, sun = lights()
                 held = amb if gauge_peak is None else amb + sun / math.pi  # (P, 3)
                 if it == gauge_from and not isinstance(gauge, bool):
                     gauge_ref = held.mean(0).clamp_min(1e-4)
@@ -594,8 +625,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                         gauge_ref = gauge_ref * (gauge_peak / gauge_ref.mean())
                 k = (amb.mean() / gauge_ref) if isinstance(gauge, bool) else held.mean(0) / gauge_ref
                 if bool((k > 0).all()):
-                    amb.div_(k)
-                    sun.div_(k)
+                    scale_lights_(k, divide=True)
                     tex.mul_(k)
                 if albedo_cap is not None:
                     # a bright photo: the fixed peak would need an albedo over 1, which the clamp cuts
@@ -604,8 +634,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
                     q = float(torch.quantile(tex[:, :W2].amax(-1).flatten(), 1.0 - ALBEDO_CAP_SHARE))
                     if q > albedo_cap:
                         s_up = q / albedo_cap
-                        amb.mul_(s_up)
-                        sun.mul_(s_up)
+                        scale_lights_(s_up)
                         tex.div_(s_up)
                         gauge_ref = gauge_ref * s_up
             tex.clamp_(0.0, 1.0)
@@ -617,6 +646,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         with torch.no_grad():
             verts = model(ident[None], expr).expand(P, -1, -1)
             fixed = [posed(verts[p], p) for p in range(P)]
+            amb, sun = lights()
             light = [(amb[p].clamp_min(0), sun[p].clamp_min(0)) for p in range(P)]
         opt_tex = torch.optim.Adam([tex], lr=lr_tex)
         for it in range(polish_iters):
@@ -638,6 +668,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     renders, metrics = [], []
     with torch.no_grad():
         verts = model(ident[None], expr).expand(P, -1, -1)
+        amb, sun = lights()
         for p in range(P):
             vc, n = posed(verts[p], p)
             img = scenes[p].render_np(vc[src], n[src], tex, amb[p].clamp_min(0), sun[p].clamp_min(0), spp=32, seed=7)

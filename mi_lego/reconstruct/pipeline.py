@@ -33,7 +33,7 @@ import numpy as np
 
 from ..io import atomic_path, atomic_write_text
 from ..render.backend import single_threaded
-from .detect import MIN_EYE_PX, Detection, LandmarkDetector, off_skin_contour
+from .detect import MIN_EYE_PX, UNSTABLE_SPREAD, Detection, LandmarkDetector, off_skin_contour
 from .image import Photo, ReconstructError, load_photo
 
 LICENCE_NOTE = ("dlib's 68-point landmark model (face_recognition_models) was trained on iBUG 300-W, "
@@ -49,6 +49,27 @@ def prepare(paths, face: int | None = None, min_eye_px: float = MIN_EYE_PX, dete
     det = detector or LandmarkDetector()
     dets = [det.detect(ph, face=face, min_eye_px=min_eye_px) for ph in photos]
     return photos, dets
+
+
+def unstable_note(d: Detection) -> str:
+    """Why detection ``d`` (:attr:`.detect.Detection.unstable`) is not trusted."""
+    return (f"dlib's landmarks are unstable on this photo: they move by {100 * d.spread:.1f} % of the eye distance "
+            f"when the face box moves by 8 % (sound detections: up to about 5 %; threshold {100 * UNSTABLE_SPREAD:g} %), "
+            "so its shape model's fit probably failed")
+
+
+def drop_unstable(photos: list[Photo], dets: list[Detection]):
+    """The photos whose landmarks to fit: with several photos, those where dlib's points are
+    unstable (:attr:`.detect.Detection.unstable`) are left out, as long as one stable photo is left;
+    a single photo, or all photos unstable, are kept (``reconstruct`` notes that the fit may be
+    wrong). Returns ``(photos, dets, left_out)``, ``left_out``: one record dict per photo left out."""
+    stable = [not d.unstable for d in dets]
+    if len(photos) > 1 and any(stable) and not all(stable):
+        left_out = [{"photo": str(ph.path), "landmark_spread_pct_eye": 100 * d.spread,
+                     "note": unstable_note(d) + ": left out of the fit"}
+                    for ph, d, ok in zip(photos, dets, stable) if not ok]
+        return ([ph for ph, ok in zip(photos, stable) if ok], [d for d, ok in zip(dets, stable) if ok], left_out)
+    return photos, dets, []
 
 
 #: Render / crop size of the photometric fit (pixels); ``smooth_fit`` uses
@@ -78,7 +99,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
                 same_camera: bool = False, same_expression: bool = False, light_first: bool = True,
                 smooth_fit: bool = False, freeze_gaze: bool = True, slide_contour: bool = True,
                 lm_kw: dict | None = None, check_contour: bool = True, deterministic: bool = False,
-                light_peak: float | str | None = None) -> dict:
+                light_peak: float | str | None = None, light_colour: str | None = None) -> dict:
     """Reconstruct from ``paths`` (one person) into folder ``out``; returns the JSON record.
     ``lm_offsets``: correct dlib's points for their definition gap to ICT's landmark vertices
     (:mod:`.landmark_offsets`, learned on synthetic training faces); ``refine_kw``: extra keyword
@@ -112,7 +133,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     need an albedo over 0.95 (``albedo_cap``): the albedo in units of that white surface. None: the
     default, 1.0 (:data:`.photometric.LIGHT_FIRST`); ``"warmup"``: the scale where the warm-up left the
     ambient (the default until 25 December). An explicit value needs the light-first schedule's gauge,
-    so not with ``light_first=False`` or ``smooth_fit`` (which have gauges of their own)."""
+    so not with ``light_first=False`` or ``smooth_fit`` (which have gauges of their own).
+    ``light_colour``: ``"shared"``: each photo's ambient and sun are one colour times two strengths
+    (``refine(shared_light_colour=True)``; the light-first schedule's default since 25 December, third
+    session); ``"free"``: six free channels (the default before); None: the schedule's."""
     import math
 
     import torch
@@ -128,6 +152,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     if res is None:
         res = SMOOTH_FIT_RES if smooth_fit else DEFAULT_RES
     refine_kw = {**(LIGHT_FIRST if light_first else {}), **(SMOOTH_FIT if smooth_fit else {}), **(refine_kw or {})}
+    if light_colour is not None:
+        if light_colour not in ("shared", "free"):
+            raise ReconstructError(f"light colour: 'shared' or 'free', not {light_colour!r}")
+        refine_kw["shared_light_colour"] = light_colour == "shared"
     if light_peak is not None:
         g = refine_kw.get("gauge", False)
         if not (light_peak == "warmup" or (isinstance(light_peak, (int, float)) and not isinstance(light_peak, bool)
@@ -143,6 +171,7 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
             refine_kw["gauge_peak"] = float(light_peak)
     t0 = time.perf_counter()
     photos, dets = photos_dets or prepare(paths, face, min_eye_px)
+    photos, dets, left_out = drop_unstable(photos, dets)
     t_detect = time.perf_counter() - t0
     sizes = sorted({ph.size for ph in photos})
     if same_camera and len(sizes) > 1:
@@ -189,7 +218,8 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
     notes = {str(ph.path): list(ph.notes) + ([f"dlib's jaw-contour points {', '.join(map(str, np.flatnonzero(o)))} "
                                               "lie off the skin (a background edge?): left out of the fit"]
                                              if o.any() else [])
-             for ph, o in zip(photos, off)}
+             + ([unstable_note(d) + ": the fit may be wrong (try another photo, or --face K)"] if d.unstable else [])
+             for ph, o, d in zip(photos, off, dets)}
     # the albedo is clamped to [0, 1]: where a photo is brighter than the fitted light allows, it
     # clips (Grace Hopper's bright photo under --light-peak 1: 6 % of the face tile)
     at_limit = albedo_at_limit(fit.albedo)
@@ -225,8 +255,10 @@ def reconstruct(paths, out: str | os.PathLike, *, face: int | None = None, min_e
 
     rec = {
         "photos": [str(ph.path) for ph in photos],
+        "left_out": left_out,  # photos given but not fitted (drop_unstable), with why
         "notes": notes,
         "detections": [{"box": list(d.box), "n_faces": d.n_faces, "face_index": d.index, "eye_px": d.eye_px,
+                        "landmark_spread_pct_eye": 100 * d.spread,
                         "landmarks": np.round(d.landmarks, 2).tolist()} for d in dets],
         "model": {"region": model.region, "n_verts": model.n_verts, "uv": "ICT-FaceKit generic_neutral_mesh.obj, "
                   "u halved (tile 1 -> [0, 0.5], tile 2 -> [0.5, 1])"},

@@ -15,7 +15,7 @@ from mi_lego.mesh import load_mesh
 #: Every command path with its flags and positionals (recorded before the package redesign of
 #: issue 21, plus ``finetune --force``, ``--no-detail`` on stylize / animate / export and
 #: ``reconstruct --light-first`` / ``--no-light-first`` / ``--smooth-fit`` / ``--slide-contour`` /
-#: ``--no-slide-contour`` / ``--deterministic`` / ``--light-peak`` since): the CLI is a contract, so a command or flag that
+#: ``--no-slide-contour`` / ``--deterministic`` / ``--light-peak`` / ``--light-colour`` since): the CLI is a contract, so a command or flag that
 #: disappears, or a new one not recorded here, fails this test.
 SURFACE = Path(__file__).with_name("cli_surface.json")
 

@@ -133,3 +133,29 @@ def test_light_peak_refused_where_it_cannot_hold(tmp_path, capsys, astronaut, ex
     p = tmp_path / "a.png"
     Image.fromarray(astronaut).save(p)
     assert what in _cli_fails(tmp_path, capsys, p, "--min-eye-px", "40", *extra)
+
+
+def test_unstable_landmarks_are_flagged_and_left_out(tmp_path, astronaut, detector):
+    """dlib's points on the astronaut's face barely move when the box moves a little; on the second,
+    false 'face' the detector finds on her suit they jump (``spread`` above ``UNSTABLE_SPREAD``). With
+    several photos such a photo is left out of the fit, with why; alone, or with every photo
+    unstable, it is kept (``reconstruct`` notes it)."""
+    from mi_lego.reconstruct.detect import UNSTABLE_SPREAD
+    from mi_lego.reconstruct.pipeline import drop_unstable
+
+    found = detector.faces(astronaut)
+    assert len(found) >= 2
+    real, false = detector.spread(astronaut, found[0][0]), detector.spread(astronaut, found[1][0])
+    assert real < 0.03 < UNSTABLE_SPREAD < false, (real, false)
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    Image.fromarray(astronaut).save(a)
+    Image.fromarray(astronaut).save(b)
+    pa, pb = load_photo(a), load_photo(b)
+    good, bad = detector.detect(pa, min_eye_px=20), detector.detect(pb, face=1, min_eye_px=20)
+    assert not good.unstable and bad.unstable and bad.spread == pytest.approx(false)
+    photos, dets, left = drop_unstable([pa, pb], [good, bad])
+    assert photos == [pa] and dets == [good]
+    assert [lo["photo"] for lo in left] == [str(b)] and "left out of the fit" in left[0]["note"]
+    assert left[0]["landmark_spread_pct_eye"] == pytest.approx(100 * false)
+    for ps, ds in (([pb], [bad]), ([pb, pb], [bad, bad])):
+        assert drop_unstable(ps, ds) == (ps, ds, [])

@@ -34,6 +34,22 @@ def _front_scene(setup, res: int, spp: int):
     return sc, to_camera(m.neutral, torch.zeros(3), torch.tensor([0.0, 0.0, -3.0])), torch.as_tensor(s.source)
 
 
+@pytest.fixture(scope="module")
+def small_shot(setup):
+    """A 192 px synthetic photo of a sampled face, its 40 px crop, its true landmarks and a landmark
+    fit: ``(crop, landmarks float64 (68, 2) px, LandmarkFit)`` (for tiny ``refine`` runs)."""
+    from mi_lego.reconstruct.photometric import make_crop
+    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+
+    m, s = setup
+    ident = m.sample_identity(1, 8004)[0].numpy()
+    shot = render_photo({}, m, s, procedural_albedo(m, s, 5), ident, np.zeros(m.n_expression, np.float32),
+                        size=192, spp=4, seed=0, sun=2.2, ambient=0.4)
+    lm = shot.landmarks.astype(np.float64)
+    init = fit_landmarks(m, [lm], [(192, 192)], iters=60)
+    return make_crop(shot.rgb, lm, 40)[0], lm, init
+
+
 def test_principal_point_convention(setup):
     """Landmark vertices projected with our pinhole land on the Mitsuba render's mesh coverage,
     with an off-centre principal point (the crop's)."""
@@ -382,13 +398,12 @@ def test_light_first_schedule_moves_the_light_toward_the_truth(setup):
     assert all(np.isfinite(f.history).all() for f in fits.values())
 
 
-def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
+def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup, small_shot):
     """What ``refine(gauge=True)`` relies on: albedo x k under lights / k renders the same image
     (up to float rounding); and with the gauge on, the fit ends with the mean ambient at its start
     (``gauge=True``) or where it was when the gauge began (``gauge=0.5``); ``gauge_peak`` holds the
     peak irradiance factor instead."""
-    from mi_lego.reconstruct.photometric import make_crop, refine, vertex_normals
-    from mi_lego.reconstruct.synth import procedural_albedo, render_photo
+    from mi_lego.reconstruct.photometric import refine, vertex_normals
 
     m, s = setup
     sc, v, src = _front_scene(setup, 40, 4)
@@ -404,12 +419,7 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
     assert face.sum() > 100 and a[face].max() > 0.1
     np.testing.assert_allclose(b[face], a[face], rtol=1e-4, atol=1e-6)
 
-    ident = m.sample_identity(1, 8004)[0].numpy()
-    shot = render_photo({}, m, s, procedural_albedo(m, s, 5), ident, np.zeros(m.n_expression, np.float32),
-                        size=192, spp=4, seed=0, sun=2.2, ambient=0.4)
-    lm = shot.landmarks.astype(np.float64)
-    init = fit_landmarks(m, [lm], [(192, 192)], iters=60)
-    crop = make_crop(shot.rgb, lm, 40)[0]
+    crop, lm, init = small_shot
     fit = refine(m, s, [crop], [lm], init, res=40, iters=6, spp=1, gauge=True, ambient0=0.45, lr_light=0.08)
     assert abs(float(fit.ambient.mean()) - 0.45) < 1e-5
     assert np.isfinite(fit.history).all() and fit.sun.min() > 0
@@ -455,6 +465,34 @@ def test_albedo_light_scale_is_unobservable_and_gauge_holds_it(setup):
                 dict(gauge=0.5, gauge_peak=1.0, albedo_cap=float("nan"))):
         with pytest.raises(ValueError, match="albedo_cap"):
             refine(m, s, [crop], [lm], init, iters=2, **kw, **bad)
+
+
+def test_shared_light_colour_gives_ambient_and_sun_one_colour(setup, small_shot):
+    """``refine(shared_light_colour=True)``: the fitted ambient and sun are one colour times two
+    strengths (the six free channels' ambient / sun split drifts apart on real photos), and the
+    light-first gauge still holds the peak with it."""
+    from mi_lego.reconstruct.photometric import LIGHT_FIRST, refine
+
+    m, s = setup
+    crop, lm, init = small_shot
+    kw = dict(res=40, spp=1, iters=9, lr_light=0.08)
+
+    def chroma(x):
+        return x / x.mean(-1, keepdims=True)
+
+    free = refine(m, s, [crop], [lm], init, **kw)
+    shared = refine(m, s, [crop], [lm], init, shared_light_colour=True, **kw)
+    # free: the two colours come apart; shared: they are one, and the light did move from white
+    assert np.abs(chroma(free.ambient) - chroma(free.sun)).max() > 1e-3
+    np.testing.assert_allclose(chroma(shared.ambient), chroma(shared.sun), rtol=1e-5)
+    assert np.abs(chroma(shared.sun) - 1).max() > 1e-4
+    assert np.isfinite(shared.history).all() and shared.sun.min() > 0 and shared.ambient.min() > 0
+    # with the light-first schedule's gauge (peak 1 from a third of the way, the albedo cap, the polish)
+    sched = {**LIGHT_FIRST, "shared_light_colour": True}
+    lf = refine(m, s, [crop], [lm], init, **{**kw, **sched, "lr_light": LIGHT_FIRST["lr_light"]})
+    np.testing.assert_allclose(chroma(lf.ambient), chroma(lf.sun), rtol=1e-5)
+    peak = float((lf.ambient[0] + lf.sun[0] / math.pi).mean())
+    assert peak >= 1.0 - 1e-5, peak  # held at 1, or raised by the cap, never lowered
 
 
 def test_scene_backward_only_for_the_inputs_asked(setup):

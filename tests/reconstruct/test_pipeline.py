@@ -234,3 +234,36 @@ def test_smooth_fit_keeps_its_own_gauge(tmp_path):
     refine = rec["settings"]["refine"]
     assert refine["gauge"] is True and refine["gauge_peak"] is None and refine["albedo_cap"] is None
     assert abs(float(np.mean(rec["lighting"][0]["ambient_rgb"])) - 0.45) < 1e-4
+
+
+def test_cli_reconstruct_light_colour(tmp_path, capsys):
+    """The default light-first schedule fits one colour for each photo's ambient and sun (the record
+    says so, and the two come out with one chromaticity); --light-colour free gives back six free
+    channels. The record carries dlib's landmark spread (this photo: a sound detection, nothing left
+    out). A bad value from a library caller: one clear error, nothing written."""
+    from PIL import Image
+
+    from mi_lego.cli import main
+    from mi_lego.reconstruct import ReconstructError
+    from mi_lego.reconstruct.detect import UNSTABLE_SPREAD
+    from mi_lego.reconstruct.pipeline import reconstruct
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(skimage_data.astronaut()).save(photo)
+    small = ["--quiet", "--min-eye-px", "40", "--iters", "6", "--lm-iters", "20", "--res", "32", "--spp", "1"]
+
+    def chroma_gap(rec):
+        light = rec["lighting"][0]
+        a, s = np.asarray(light["ambient_rgb"]), np.asarray(light["sun_irradiance_rgb"])
+        return float(np.abs(a / a.mean() - s / s.mean()).max())
+
+    assert main(["reconstruct", str(photo), "--out", str(tmp_path / "shared"), *small]) == 0, capsys.readouterr().err
+    rec = json.loads((tmp_path / "shared" / "reconstruction.json").read_text())
+    assert rec["settings"]["refine"]["shared_light_colour"] is True and chroma_gap(rec) < 1e-5
+    assert rec["left_out"] == [] and 0 <= rec["detections"][0]["landmark_spread_pct_eye"] < 100 * UNSTABLE_SPREAD
+    assert main(["reconstruct", str(photo), "--out", str(tmp_path / "free"), *small, "--light-colour", "free"]) == 0
+    rec = json.loads((tmp_path / "free" / "reconstruction.json").read_text())
+    assert rec["settings"]["refine"]["shared_light_colour"] is False and chroma_gap(rec) > 1e-4
+    with pytest.raises(ReconstructError, match="light colour"):
+        reconstruct([photo], tmp_path / "bad", light_colour="pink", progress=False)
+    assert not (tmp_path / "bad").exists()
