@@ -18,6 +18,8 @@ Each case is reconstructed by the same pipeline as the CLI (dlib landmarks inclu
   global gain (the albedo / light-intensity scale ambiguity);
 - relighting under a novel light and camera (front, light from the lower right): PSNR and SSIM
   on the face mask, fitted mesh (rigidly aligned) + fitted albedo vs truth mesh + truth albedo;
+  and, as diagnostics, with the true albedo, with the true mesh, and with the fitted mesh
+  similarity-aligned (at the true size: what one photo's size ambiguity costs in relighting);
 - landmark reprojection: the fitted model's 68 landmark vertices through the fitted camera vs
   the true projections, RMS in % of the true inter-ocular (eye-centre) distance; and vs dlib's;
   also split into the jaw contour and the inner 51 points, and into five groups

@@ -36,7 +36,7 @@ UNSTABLE_SPREAD = 0.07
 class Detection:
     """One face in a photo: ``landmarks`` float64 (68, 2) pixel (x, y); ``box`` (x0, y0, x1, y1);
     ``n_faces`` found in the photo, ``index`` of the one taken (0 = largest), ``eye_px``; ``spread``:
-    :meth:`LandmarkDetector.spread` (fraction of the eye distance; 0: not measured)."""
+    :meth:`LandmarkDetector.spread` (fraction of the eye distance; the default 0.0: not measured)."""
 
     landmarks: np.ndarray
     box: tuple[int, int, int, int]

@@ -375,6 +375,25 @@ class PhotoFit:
     metrics: list[dict]
 
 
+def fill_unseen(tex: np.ndarray, seen: np.ndarray, reach: float = 6.0) -> np.ndarray:
+    """``tex`` float (H, W, 3) with its texels outside ``seen`` bool (H, W) filled: the seen texels'
+    median colour, blended toward the nearest seen texel's colour with weight ``exp(-d / reach)``
+    (``d``: distance to it in texels), so the fill meets the seen albedo without a step. No photo
+    constrains those texels (scalp, neck, the back of the head); left alone they keep whatever the
+    start and the gauge's per-channel steps made of them. Without a seen texel: ``tex`` unchanged."""
+    from scipy.ndimage import distance_transform_edt
+
+    tex = np.asarray(tex, dtype=np.float32)
+    seen = np.asarray(seen, dtype=bool)
+    if not seen.any() or seen.all():
+        return tex.copy()
+    d, (iy, ix) = distance_transform_edt(~seen, return_indices=True)
+    med = np.median(tex[seen], axis=0)
+    w = np.exp(-d / reach)[..., None]
+    out = np.where(seen[..., None], tex, med + w * (tex[iy, ix] - med))
+    return out.astype(np.float32)
+
+
 def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: LandmarkFit, *, res: int = 160,
            iters: int = DEFAULT_ITERS, spp: int = 8, w_lm: float = LANDMARK_WEIGHT, w_id: float = 2e-3, w_exp: float | None = None,
            w_smooth: float = 20.0, w_sym: float = ALBEDO_SYMMETRY, w_mean: float = 0.02, lr_tex: float = 0.03,
@@ -383,7 +402,7 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
            sun0: float = 1.6, warm_frac: float = 0.0, warm_smooth: float = 200.0, lr_light_after: float | None = None,
            dir_search_at: float | tuple = 0.0, gauge: bool | float = False, gauge_peak: float | None = None,
            albedo_cap: float | None = None, polish_iters: int = 0, polish_smooth: float = 20.0, polish_sym: float | None = None,
-           shared_light_colour: bool = False, frozen_expr=(), slide_contour: bool = False, point_weights=None,
+           shared_light_colour: bool = False, fill: bool = False, frozen_expr=(), slide_contour: bool = False, point_weights=None,
            albedo0: np.ndarray | None = None, progress=None, seed: int = 0) -> PhotoFit:
     """Photometric refinement of ``init`` against ``crops`` (see the module docstring); ``offsets``
     (68, 3) model units are added to the landmark vertices in the landmark term (as in the landmark fit);
@@ -420,6 +439,8 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
     photo's ambient and sun share one colour (ambient = a c, sun = s c; c (3,) with mean 1, a and s
     scalars) instead of six free channels, whose split between the two drifts to opposite colour casts
     on real photos (an ambient / sun split per channel is all the photo's shading constrains).
+    ``fill``: at the end, the texels no photo's face mask sees take the seen albedo's colour
+    (:func:`fill_unseen`; the seen ones: where the photo term's gradient reaches, two texels dilated).
     ``w_exp``: the L1 expression prior (None: :data:`.landmark_fit.EXPRESSION_PRIOR`), ``frozen_expr``:
     expression indices held at 0 (``reconstruct`` passes the gaze shapes); ``slide_contour``: the
     landmark term's jaw contour slides along the face's outline (:class:`.landmark_fit.ContourSlider`);
@@ -665,6 +686,22 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
             if progress is not None:
                 progress(1)
 
+    if fill:
+        # which texels the photos see: where the photo term's gradient reaches (one more render each)
+        from scipy.ndimage import binary_dilation
+
+        probe = tex.detach().clone().requires_grad_(True)
+        with torch.no_grad():
+            verts = model(ident[None], expr).expand(P, -1, -1)
+            amb, sun = lights()
+        for p in range(P):
+            vc, n = posed(verts[p], p)
+            img = scenes[p].render(vc[src], n[src], probe, amb[p].clamp_min(0), sun[p].clamp_min(0),
+                                   seed=seed * 100003 + 7919 + p)
+            photo_term(img, p).backward()
+        seen = binary_dilation(probe.grad.abs().amax(-1).numpy() > 0, iterations=2)
+        with torch.no_grad():
+            tex.copy_(torch.from_numpy(fill_unseen(tex.detach().numpy(), seen)))
     renders, metrics = [], []
     with torch.no_grad():
         verts = model(ident[None], expr).expand(P, -1, -1)

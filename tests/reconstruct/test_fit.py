@@ -673,3 +673,42 @@ def test_scene_backward_reuses_the_forwards_positions(setup):
     assert cos(gt0, gt1, dim=0) > 0.99, cos(gt0, gt1, dim=0)
     assert cos(gv0, gv1, dim=0) > 0.9, cos(gv0, gv1, dim=0)  # two independent seeds: about 0.08
     torch.testing.assert_close(gl0, gl1, rtol=0.02, atol=0.0)
+
+
+def test_fill_unseen_takes_the_seen_colour():
+    """``fill_unseen``: seen texels as they were; unseen ones the seen texels' median colour far from
+    them, the nearest seen colour next to them; nothing seen: nothing changed."""
+    from mi_lego.reconstruct.photometric import fill_unseen
+
+    rng = np.random.default_rng(0)
+    tex = np.full((40, 80, 3), (0.2, 0.4, 0.9), np.float32)  # the unseen start: blue
+    seen = np.zeros((40, 80), bool)
+    seen[10:30, 5:25] = True
+    tex[seen] = rng.uniform(0.5, 0.7, (int(seen.sum()), 3)) * (1.0, 0.7, 0.5)  # skin-like, noisy
+    out = fill_unseen(tex, seen, reach=3.0)
+    np.testing.assert_array_equal(out[seen], tex[seen])
+    med = np.median(tex[seen], 0)
+    np.testing.assert_allclose(out[20, 79], med, atol=1e-4)  # 55 texels away
+    np.testing.assert_allclose(out[20, 25], med + np.exp(-1 / 3.0) * (tex[20, 24] - med), atol=1e-5)
+    np.testing.assert_array_equal(fill_unseen(tex, np.zeros_like(seen)), tex)
+
+
+def test_refine_fill_paints_the_unseen_texels(setup, small_shot):
+    """``refine(fill=True)``: the texels no photo's face mask sees (the head tile's far corner) end at
+    the seen albedo's median colour instead of where the start and the gauge left them; the seen
+    texels are those of the fit without the fill (two runs: float reordering only)."""
+    from mi_lego.reconstruct.photometric import TEX_SHAPE, refine
+
+    m, s = setup
+    crop, lm, init = small_shot
+    blue = np.broadcast_to(np.float32([0.2, 0.4, 0.9]), TEX_SHAPE + (3,))
+    kw = dict(res=40, spp=1, iters=6, lr_light=0.08, gauge=0.5, albedo0=blue)
+    plain = refine(m, s, [crop], [lm], init, **kw).albedo
+    filled = refine(m, s, [crop], [lm], init, fill=True, **kw).albedo
+    same = (np.abs(filled - plain) < 1e-3).all(-1)
+    moved = (np.abs(plain - blue) > 1e-2).any(-1)  # texels the fit changed: the seen ones, mostly
+    assert 0.02 < (same & moved).mean() < 0.5 and not same[:16, -16:].any()
+    med = np.median(filled[same & moved], 0)
+    corner = filled[:16, -16:].reshape(-1, 3)
+    np.testing.assert_allclose(corner, np.broadcast_to(med, corner.shape), atol=0.03)
+    assert np.abs(plain[:16, -16:] - filled[:16, -16:]).max() > 0.03  # the fill moved them
