@@ -663,12 +663,13 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         if progress is not None:
             progress(1)
 
+    # shape, pose and light are final from here on: the polish, the fill and the last renders share them
+    with torch.no_grad():
+        verts = model(ident[None], expr).expand(P, -1, -1)
+        fixed = [posed(verts[p], p) for p in range(P)]
+        amb, sun = lights()
+        light = [(amb[p].clamp_min(0), sun[p].clamp_min(0)) for p in range(P)]
     if polish_iters > 0:
-        with torch.no_grad():
-            verts = model(ident[None], expr).expand(P, -1, -1)
-            fixed = [posed(verts[p], p) for p in range(P)]
-            amb, sun = lights()
-            light = [(amb[p].clamp_min(0), sun[p].clamp_min(0)) for p in range(P)]
         opt_tex = torch.optim.Adam([tex], lr=lr_tex)
         for it in range(polish_iters):
             opt_tex.zero_grad()
@@ -691,24 +692,18 @@ def refine(model, uvsplit, crops: list[Crop], lm_full: list[np.ndarray], init: L
         from scipy.ndimage import binary_dilation
 
         probe = tex.detach().clone().requires_grad_(True)
-        with torch.no_grad():
-            verts = model(ident[None], expr).expand(P, -1, -1)
-            amb, sun = lights()
         for p in range(P):
-            vc, n = posed(verts[p], p)
-            img = scenes[p].render(vc[src], n[src], probe, amb[p].clamp_min(0), sun[p].clamp_min(0),
-                                   seed=seed * 100003 + 7919 + p)
+            vc, n = fixed[p]
+            img = scenes[p].render(vc[src], n[src], probe, *light[p], seed=seed * 100003 + 7919 + p)
             photo_term(img, p).backward()
         seen = binary_dilation(probe.grad.abs().amax(-1).numpy() > 0, iterations=2)
         with torch.no_grad():
             tex.copy_(torch.from_numpy(fill_unseen(tex.detach().numpy(), seen)))
     renders, metrics = [], []
     with torch.no_grad():
-        verts = model(ident[None], expr).expand(P, -1, -1)
-        amb, sun = lights()
         for p in range(P):
-            vc, n = posed(verts[p], p)
-            img = scenes[p].render_np(vc[src], n[src], tex, amb[p].clamp_min(0), sun[p].clamp_min(0), spp=32, seed=7)
+            vc, n = fixed[p]
+            img = scenes[p].render_np(vc[src], n[src], tex, *light[p], spp=32, seed=7)
             renders.append(img)
             m = crops[p].mask
             e = linear_to_srgb(img)[m] - crops[p].srgb[m] / 255.0
